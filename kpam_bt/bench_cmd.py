@@ -1,0 +1,17 @@
+"""`kpam-bt bench WHICH`: dispatches to the benchmark that lives beside the code it measures."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCHMARKS = {
+    "solver": "kpam_bt.kpam.bench",
+    "ik": "kpam_bt.motion.bench",
+    "keypoints": "kpam_bt.perception.bench",
+    "trial": "kpam_bt.eval.bench",
+}
+
+
+def main(args: argparse.Namespace) -> int:
+    return importlib.import_module(BENCHMARKS[args.which]).main(args)

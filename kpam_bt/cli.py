@@ -1,0 +1,111 @@
+"""The `kpam-bt` command line: the argument contract for every command, dispatched lazily.
+
+Each command's arguments are declared here (scripts and checks rely on these names); its work
+lives in the module named by its handler, imported only when the command runs, so
+`kpam-bt --help` and `kpam-bt show` stay fast. A handler takes the parsed arguments and returns
+the exit code. A `UserInputError` becomes one line per problem on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from kpam_bt.errors import UserInputError
+
+TASKS_HELP = "a shipped task name (mug_on_shelf, mug_on_rack, shoe_on_rack) or a task YAML file"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad option is one line and exit code 2, without the usage block."""
+
+    def error(self, message: str) -> None:  # noqa: D102 - argparse's hook
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _handler(target: str):
+    def run(args: argparse.Namespace) -> int:
+        module_name, function_name = target.split(":")
+        return getattr(importlib.import_module(module_name), function_name)(args)
+
+    return run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="kpam-bt", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    scene = commands.add_parser("scene", help="build the cell with one object and record it in rerun")
+    scene.add_argument("task", help=TASKS_HELP)
+    scene.add_argument("--seed", type=int, default=0)
+    scene.add_argument("--object", dest="object_dir", help="an object asset directory (object.yaml)")
+    scene.add_argument("--rerun", dest="rerun_path", required=True, help="the .rrd file to write")
+    scene.set_defaults(run=_handler("kpam_bt.world.scene_cmd:main"))
+
+    run = commands.add_parser("run", help="run one trial of a task through its behaviour tree")
+    run.add_argument("task", help=TASKS_HELP)
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--tree", help="the tree to run (default: the task's own)")
+    run.add_argument("--object", dest="object_dir", help="an object asset directory (object.yaml)")
+    run.add_argument("--rerun", dest="rerun_path", help="write a recording of the trial to this .rrd file")
+    run.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
+    run.set_defaults(run=_handler("kpam_bt.eval.trial_cmd:main"))
+
+    evaluate = commands.add_parser("eval", help="run a campaign of trials and report success rates")
+    evaluate.add_argument("task", help=TASKS_HELP)
+    evaluate.add_argument("--trials", type=int, default=20)
+    evaluate.add_argument("--workers", type=int, default=1)
+    evaluate.add_argument("--tree", action="append", dest="trees", help="a tree to evaluate (repeatable)")
+    evaluate.add_argument("--objects", dest="objects_dir", help="a folder of object asset directories")
+    evaluate.add_argument("--out", dest="out_dir", default="runs/eval")
+    evaluate.add_argument("--json", action="store_true")
+    evaluate.set_defaults(run=_handler("kpam_bt.eval.campaign_cmd:main"))
+
+    solve = commands.add_parser("solve", help="solve a kPAM spec for T_action given world-frame keypoints")
+    solve.add_argument("spec", help="a task file (its kpam part is used) or a bare kPAM spec")
+    solve.add_argument("--keypoints", required=True, help="JSON mapping keypoint names to world [x, y, z]")
+    solve.add_argument("--fixtures", help="YAML or JSON giving fixture frame poses (default: the shipped cell)")
+    solve.add_argument("--json", action="store_true")
+    solve.set_defaults(run=_handler("kpam_bt.kpam.solve_cmd:main"))
+
+    bench = commands.add_parser("bench", help="benchmarks: medians and ratios measured side by side")
+    bench.add_argument("which", choices=["solver", "ik", "keypoints", "trial"])
+    bench.add_argument("--json", action="store_true")
+    bench.add_argument("--count", type=int, help="problems per benchmark (default: the benchmark's own)")
+    bench.add_argument("--seed", type=int, default=0)
+    bench.set_defaults(run=_handler("kpam_bt.bench_cmd:main"))
+
+    for name, help_text in (("trees", "list installed trees"), ("skills", "list installed skills")):
+        listing = commands.add_parser(name, help=help_text)
+        listing.set_defaults(run=_handler(f"kpam_bt.registry_cmd:main_{name}"))
+    show = commands.add_parser("show", help="draw a tree (unicode), no simulator needed")
+    show.add_argument("tree")
+    show.add_argument("--task", help="the task to build the tree for (default: the tree's own)")
+    show.set_defaults(run=_handler("kpam_bt.registry_cmd:main_show"))
+
+    objects = commands.add_parser("objects", help="object categories and instances")
+    objects_commands = objects.add_subparsers(dest="objects_command", required=True, parser_class=_Parser)
+    generate = objects_commands.add_parser("generate", help="write generated instances as asset directories")
+    generate.add_argument("category")
+    generate.add_argument("--split", choices=["train", "test"], required=True)
+    generate.add_argument("--count", type=int, required=True)
+    generate.add_argument("--out", dest="out_dir", required=True)
+    generate.add_argument("--start", type=int, default=0, help="index of the first instance")
+    generate.set_defaults(run=_handler("kpam_bt.world.objects.generate_cmd:main"))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except UserInputError as error:
+        for problem in error.problems:
+            print(f"kpam-bt {args.command}: error: {problem}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

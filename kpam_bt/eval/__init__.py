@@ -1,0 +1,1 @@
+"""Trials, campaigns, physics judges, metrics and reports."""

@@ -1,0 +1,1 @@
+"""The Pinocchio model of the Panda, inverse kinematics, trajectories and grasp planning."""

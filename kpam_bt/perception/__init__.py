@@ -1,0 +1,1 @@
+"""Cameras to point clouds, segmentation, the keypoint network, training and fusion."""

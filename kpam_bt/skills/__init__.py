@@ -1,0 +1,1 @@
+"""py_trees behaviours, one skill a module, each with a declared contract."""

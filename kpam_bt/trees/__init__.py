@@ -1,0 +1,1 @@
+"""One tree builder a task (and its variants), registered by name."""

@@ -1,0 +1,1 @@
+"""Every rerun call lives here."""

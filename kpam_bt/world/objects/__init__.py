@@ -1,0 +1,1 @@
+"""Object categories, procedural instance generators, and the asset-directory loader."""
