@@ -1,0 +1,90 @@
+"""Putting an ObjectAsset into a pybullet world, and reading its pose back.
+
+Every convex piece is kept: the asset's piece files are merged into one multi-object OBJ (one
+``o`` group per piece, cached under ``<cache>/collision/<hash>.obj``) and loaded with
+``createCollisionShape(GEOM_MESH, fileName=...)``, which makes one convex hull per group
+(``createCollisionShapeArray`` would silently keep only 16). Mass and inertia are the asset's:
+the inertial frame I (centre of mass, principal axes) is given to pybullet explicitly.
+
+pybullet reports a base's pose as its inertial frame: X_WO = X_WI * inv(X_OI).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from kpam_bt.transforms import from_pos_quat, inv, to_pos_quat
+from kpam_bt.world.objects.asset import ObjectAsset
+from kpam_bt.world.objects.cache import cache_dir, write_atomic
+from kpam_bt.world.objects.pieces import obj_text, read_obj_pieces
+
+LATERAL_FRICTION = 0.9
+SPINNING_FRICTION = 0.003  # [m]: resists spinning about the contact normal
+ROLLING_FRICTION = 0.0002  # [m]: resists rolling
+
+
+def combined_collision_file(asset: ObjectAsset) -> Path:
+    """One OBJ holding every collision piece of `asset` as its own ``o`` group (cached by content)."""
+    digest = hashlib.sha256()
+    for path in asset.collision_paths:
+        digest.update(path.read_bytes())
+    target = cache_dir() / "collision" / f"{digest.hexdigest()[:32]}.obj"
+    if not target.is_file():
+        pieces = [piece for path in asset.collision_paths for piece in read_obj_pieces(path)]
+        write_atomic(target, obj_text(pieces))
+    return target
+
+
+def spawn_object(client: int, asset: ObjectAsset, X_WO: np.ndarray) -> int:
+    """Create `asset` as a dynamic body with its frame O at X_WO; returns the body id."""
+    import pybullet as p
+
+    collision = p.createCollisionShape(p.GEOM_MESH, fileName=str(combined_collision_file(asset)), physicsClientId=client)
+    visual = p.createVisualShape(p.GEOM_MESH, fileName=str(asset.visual_path), rgbaColor=list(asset.color), physicsClientId=client)
+    if collision < 0 or visual < 0:
+        raise RuntimeError(f"pybullet could not create shapes for {asset.directory}")
+    com_O, quat_OI = to_pos_quat(asset.X_OI)
+    position, orientation = to_pos_quat(X_WO)
+    body = p.createMultiBody(
+        baseMass=asset.mass_kg,
+        baseCollisionShapeIndex=collision,
+        baseVisualShapeIndex=visual,
+        basePosition=position,
+        baseOrientation=orientation,
+        baseInertialFramePosition=com_O,
+        baseInertialFrameOrientation=quat_OI,
+        physicsClientId=client,
+    )
+    p.changeDynamics(
+        body,
+        -1,
+        localInertiaDiagonal=asset.inertia_diag_kgm2.tolist(),
+        lateralFriction=LATERAL_FRICTION,
+        spinningFriction=SPINNING_FRICTION,
+        rollingFriction=ROLLING_FRICTION,
+        physicsClientId=client,
+    )
+    # Until the next collision pass the broadphase holds a stale box for the new body, and ray
+    # tests (cameras' depth is rendered separately; rayTest is not) miss parts of it.
+    p.performCollisionDetection(physicsClientId=client)
+    return body
+
+
+def object_pose(client: int, body: int, asset: ObjectAsset) -> np.ndarray:
+    """X_WO of a spawned object (pybullet reports the inertial frame; this undoes that offset)."""
+    import pybullet as p
+
+    X_WI = from_pos_quat(*p.getBasePositionAndOrientation(body, physicsClientId=client))
+    return X_WI @ inv(asset.X_OI)
+
+
+def set_object_pose(client: int, body: int, asset: ObjectAsset, X_WO: np.ndarray) -> None:
+    """Teleport a spawned object so its frame O is at X_WO, at rest."""
+    import pybullet as p
+
+    position, orientation = to_pos_quat(X_WO @ asset.X_OI)
+    p.resetBasePositionAndOrientation(body, position, orientation, physicsClientId=client)
+    p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)
