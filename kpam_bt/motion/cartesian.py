@@ -1,0 +1,93 @@
+"""Straight-line Cartesian moves of a tool frame, solved into joint paths by IK waypoint by waypoint.
+
+The line of a frame T (the tool frame by default) from X_WT_start to X_WT_goal interpolates the translation linearly and the rotation by
+slerp, with one pose every max_translation_step_m / max_rotation_step_rad (whichever needs more).
+Each pose is solved by IK seeded with the previous solution; a failed solve, or any joint moving
+more than max_joint_jump_rad between neighbours (the solver jumped to another branch, so the
+tool would leave the line between the waypoints), rejects the line. `trajectory_along_path` then
+times the joint path without stopping at its points.
+
+This is the paper's approach to the place pose: T_approach -> T_action, a straight line along the
+task's approach axis (`approach_pose`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from kpam_bt.errors import KpamBtError
+from kpam_bt.motion.ik import IkConfig, solve_ik
+from kpam_bt.motion.kinematics import TOOL_FRAME
+from kpam_bt.transforms import make_X
+
+
+class CartesianPathError(KpamBtError):
+    """A straight line could not be followed: IK failed or jumped at one of its waypoints."""
+
+    def __init__(self, waypoint: int, count: int, reason: str):
+        self.waypoint = waypoint
+        self.reason = reason
+        super().__init__(f"straight-line move: waypoint {waypoint} of {count}: {reason}")
+
+
+@dataclass(frozen=True)
+class CartesianConfig:
+    max_translation_step_m: float = 0.005
+    max_rotation_step_rad: float = math.radians(2.0)
+    max_joint_jump_rad: float = 0.15  # between neighbouring waypoints, any joint
+    ik: IkConfig = IkConfig()
+
+
+@dataclass(frozen=True)
+class CartesianPath:
+    X_WT: np.ndarray  # (N, 4, 4) tool poses along the line
+    q: np.ndarray  # (N, 7) their IK solutions; q[0] is the start configuration
+
+
+def approach_pose(X_WT: np.ndarray, approach_axis_W: np.ndarray, distance_m: float) -> np.ndarray:
+    """The pose distance_m back along approach_axis_W (the direction of travel) from X_WT, same rotation."""
+    axis = np.asarray(approach_axis_W, dtype=float)
+    X = X_WT.copy()
+    X[:3, 3] -= distance_m * axis / np.linalg.norm(axis)
+    return X
+
+
+def interpolate_line(X_WT_start: np.ndarray, X_WT_goal: np.ndarray, config: CartesianConfig = CartesianConfig()) -> np.ndarray:
+    """Poses (N, 4, 4) from start to goal inclusive: linear translation, slerped rotation."""
+    distance = float(np.linalg.norm(X_WT_goal[:3, 3] - X_WT_start[:3, 3]))
+    rotations = Rotation.from_matrix(np.stack([X_WT_start[:3, :3], X_WT_goal[:3, :3]]))
+    angle = float((rotations[0].inv() * rotations[1]).magnitude())
+    n = max(1, math.ceil(distance / config.max_translation_step_m), math.ceil(angle / config.max_rotation_step_rad))
+    fractions = np.linspace(0.0, 1.0, n + 1)
+    R = Slerp([0.0, 1.0], rotations)(fractions).as_matrix()
+    p = (1 - fractions)[:, None] * X_WT_start[:3, 3] + fractions[:, None] * X_WT_goal[:3, 3]
+    return np.stack([make_X(R[i], p[i]) for i in range(n + 1)])
+
+
+def plan_cartesian_line(
+    X_WT_start: np.ndarray,
+    X_WT_goal: np.ndarray,
+    q_start: np.ndarray,
+    frame: str = TOOL_FRAME,
+    config: CartesianConfig = CartesianConfig(),
+) -> CartesianPath:
+    """The joint path that keeps `frame` (the tool T, or panda_hand) on the line from X_WT_start to
+    X_WT_goal; q_start must put it at X_WT_start.
+
+    Raises CartesianPathError naming the first waypoint where IK fails or a joint jumps.
+    """
+    poses = interpolate_line(X_WT_start, X_WT_goal, config)
+    q = [np.asarray(q_start, dtype=float)]
+    for i, X in enumerate(poses[1:], start=1):
+        outcome = solve_ik(X, frame=frame, q_seed=q[-1], config=config.ik)
+        if not outcome.success:
+            raise CartesianPathError(i, len(poses) - 1, "no IK solution")
+        jump = float(np.max(np.abs(outcome.q - q[-1])))
+        if jump > config.max_joint_jump_rad:
+            raise CartesianPathError(i, len(poses) - 1, f"a joint jumps {jump:.3f} rad (limit {config.max_joint_jump_rad})")
+        q.append(np.asarray(outcome.q, dtype=float))
+    return CartesianPath(poses, np.stack(q))
