@@ -19,13 +19,12 @@ from kpam_bt.eval.judges import (
     judge_mug_on_rack,
     judge_mug_on_shelf,
     judge_shoe_on_rack,
-    object_pose,
 )
 from kpam_bt.transforms import make_X, transform_points
 from kpam_bt.world.fixtures import create_fixture, create_floor, create_table
 from kpam_bt.world.layout import DEFAULT_LAYOUT, fixture_frames
 from kpam_bt.world.objects.asset import ObjectAsset, load_asset
-from kpam_bt.world.objects.spawn import spawn_object
+from kpam_bt.world.objects.spawn import object_pose, spawn_object
 from kpam_bt.world.robot import Robot
 
 FRAMES = fixture_frames(DEFAULT_LAYOUT)

@@ -46,7 +46,7 @@ def _step(client: int, seconds: float) -> None:
 
 
 def _keypoints_W(client: int, body: int, asset: ObjectAsset) -> dict[str, np.ndarray]:
-    X_WO = object_pose(client, body, asset)
+    X_WO = object_pose(client, body)
     return {name: transform_points(X_WO, p_O) for name, p_O in asset.keypoints_O.items()}
 
 
@@ -67,7 +67,7 @@ def test_spawn_keeps_every_convex_piece(world, tmp_path):
     mass, *_ = p.getDynamicsInfo(body, -1, physicsClientId=world)
     inertia = p.getDynamicsInfo(body, -1, physicsClientId=world)[2]
     assert mass == pytest.approx(asset.mass_kg) and np.allclose(inertia, asset.inertia_diag_kgm2)
-    assert np.allclose(object_pose(world, body, asset), make_X(p=[0, 0, 0.05]), atol=1e-9)
+    assert np.allclose(object_pose(world, body), make_X(p=[0, 0, 0.05]), atol=1e-9)
 
 
 @pytest.mark.parametrize("index", [0, 2, 4])  # square, ring, and a small ring handle
@@ -77,7 +77,7 @@ def test_mug_dropped_on_the_table_settles_upright(world, tmp_path, index):
     tilt = Rotation.from_euler("xz", [4.0, 70.0 * index], degrees=True).as_matrix()
     body = spawn_object(world, asset, make_X(tilt, [0.0, 0.0, 0.02]))
     _step(world, 1.5)
-    X_WO = object_pose(world, body, asset)
+    X_WO = object_pose(world, body)
     k = _keypoints_W(world, body, asset)
     assert X_WO[2, 2] > np.cos(np.deg2rad(1.0))  # upright
     assert abs(k["bottom_center"][2]) < 0.002
@@ -99,7 +99,7 @@ def test_a_ball_dropped_into_a_mug_stays_inside(world, tmp_path):
     )
     _step(world, 2.0)
     position = np.array(p.getBasePositionAndOrientation(ball, physicsClientId=world)[0])
-    p_O = transform_points(np.linalg.inv(object_pose(world, body, asset)), position)
+    p_O = transform_points(np.linalg.inv(object_pose(world, body)), position)
     inner_radius = params.outer_radius(p_O[2]) - params.wall_m
     assert np.hypot(p_O[0], p_O[1]) < inner_radius - radius + 1e-3
     assert p_O[2] == pytest.approx(params.bottom_m + radius, abs=0.0015)  # resting on the inside bottom
@@ -178,7 +178,7 @@ def test_shoe_settles_on_its_sole_with_a_pinchable_heel_counter(world, tmp_path,
     tilt = Rotation.from_euler("xyz", [3.0, 2.0, 40.0], degrees=True).as_matrix()
     body = spawn_object(world, asset, make_X(tilt, [0.1, -0.05, 0.03]))
     _step(world, 1.5)
-    X_WO = object_pose(world, body, asset)
+    X_WO = object_pose(world, body)
     k = _keypoints_W(world, body, asset)
     assert X_WO[2, 2] > np.cos(np.deg2rad(1.5))
     for name in ("heel_bottom", "arch_bottom", "ball_bottom"):

@@ -29,7 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from kpam_bt.errors import KpamBtError
-from kpam_bt.transforms import from_pos_quat, inv, transform_points
+from kpam_bt.transforms import transform_points
+from kpam_bt.world.objects.spawn import object_pose
 
 
 class JudgeInputError(KpamBtError):
@@ -56,16 +57,6 @@ class JudgeConfig:
 
 Criteria = Callable[[np.ndarray, dict[str, bool], float], tuple[list[str], dict[str, float]]]
 SUPPORTS = ("floor", "table")
-
-
-def object_pose(client: int, body: int) -> np.ndarray:
-    """X_WO of a body whose base frame is O: pybullet reports the inertial frame I, so X_WO = X_WI inv(X_OI)."""
-    import pybullet as p
-
-    X_WI = from_pos_quat(*p.getBasePositionAndOrientation(body, physicsClientId=client))
-    info = p.getDynamicsInfo(body, -1, physicsClientId=client)
-    X_OI = from_pos_quat(info[3], info[4])
-    return X_WI @ inv(X_OI)
 
 
 def _touching(client: int, a: int, b: int, distance_m: float) -> bool:

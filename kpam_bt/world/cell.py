@@ -143,7 +143,7 @@ class Cell:
 
     def X_WO(self) -> np.ndarray:
         """The object's pose (its asset frame O) in the world."""
-        return object_pose(self.client, self.bodies["object"], self.asset)
+        return object_pose(self.client, self.bodies["object"])
 
     def settle(self, max_steps: int = SETTLE_MAX_STEPS, body: int | None = None, criteria: SettleCriteria = SettleCriteria()) -> bool:
         """Step until the body (default: the object) is at rest; True if it settled within max_steps."""

@@ -73,12 +73,13 @@ def spawn_object(client: int, asset: ObjectAsset, X_WO: np.ndarray) -> int:
     return body
 
 
-def object_pose(client: int, body: int, asset: ObjectAsset) -> np.ndarray:
-    """X_WO of a spawned object (pybullet reports the inertial frame; this undoes that offset)."""
+def object_pose(client: int, body: int) -> np.ndarray:
+    """X_WO of a body whose base frame is O: pybullet reports the inertial frame I, so X_WO = X_WI inv(X_OI)."""
     import pybullet as p
 
     X_WI = from_pos_quat(*p.getBasePositionAndOrientation(body, physicsClientId=client))
-    return X_WI @ inv(asset.X_OI)
+    info = p.getDynamicsInfo(body, -1, physicsClientId=client)
+    return X_WI @ inv(from_pos_quat(info[3], info[4]))
 
 
 def set_object_pose(client: int, body: int, asset: ObjectAsset, X_WO: np.ndarray) -> None:
