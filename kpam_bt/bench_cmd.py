@@ -8,7 +8,6 @@ import importlib
 BENCHMARKS = {
     "solver": "kpam_bt.kpam.bench",
     "ik": "kpam_bt.motion.bench",
-    "keypoints": "kpam_bt.perception.bench",
     "trial": "kpam_bt.eval.bench",
 }
 

@@ -11,7 +11,7 @@ import pytest
 from kpam_bt.motion.execution import ExecutionState, TrajectoryExecution
 from kpam_bt.motion.trajectory import panda_speed_limits, trajectory_through_waypoints
 from kpam_bt.world.cell import Cell
-from kpam_bt.world.robot import GRASP_TARGET_LINK, HOME_Q
+from kpam_bt.world.robot import HOME_Q
 
 LIMITS = panda_speed_limits()
 Q_HOME = np.array(HOME_Q)
@@ -36,9 +36,9 @@ def _run(execution: TrajectoryExecution, max_ticks: int = 400):
 def test_trajectory_is_tracked_to_the_goal(cell):
     trajectory = trajectory_through_waypoints([Q_HOME, Q_AWAY, Q_HOME + 0.2], LIMITS, 0.6)
     cell.robot.set_q(Q_AWAY)
-    X_goal = cell.robot.X_WL(GRASP_TARGET_LINK)
+    X_goal = cell.robot.X_WT()
     cell.robot.set_q(Q_HOME + 0.2)
-    X_end = cell.robot.X_WL(GRASP_TARGET_LINK)
+    X_end = cell.robot.X_WT()
     cell.robot.set_q(Q_HOME)
     execution = TrajectoryExecution(cell.robot, trajectory, body_names=cell.bodies)
     worst = 0.0
@@ -46,13 +46,13 @@ def test_trajectory_is_tracked_to_the_goal(cell):
     for _ in range(400):
         status = execution.advance(TICK_STEPS)
         worst = max(worst, status.tracking_error_rad)
-        passed_goal = min(passed_goal, np.linalg.norm(cell.robot.X_WL(GRASP_TARGET_LINK)[:3, 3] - X_goal[:3, 3]))
+        passed_goal = min(passed_goal, np.linalg.norm(cell.robot.X_WT()[:3, 3] - X_goal[:3, 3]))
         if status.state is not ExecutionState.RUNNING:
             break
     assert status.state is ExecutionState.DONE, status.reason
     assert status.sim_time_s <= trajectory.duration_s + 0.5
     assert np.max(np.abs(cell.robot.q() - (Q_HOME + 0.2))) < 2e-3  # rad
-    assert np.linalg.norm(cell.robot.X_WL(GRASP_TARGET_LINK)[:3, 3] - X_end[:3, 3]) < 2e-3  # m
+    assert np.linalg.norm(cell.robot.X_WT()[:3, 3] - X_end[:3, 3]) < 2e-3  # m
     assert worst < 0.02  # rad, all along the way
     assert passed_goal < 0.01  # the middle waypoint was visited (a stop there)
 
@@ -99,9 +99,9 @@ def test_stop_halts_the_arm_where_it_is(cell):
 
 def test_unexpected_contact_fails_and_names_the_body(cell):
     cell.robot.set_q(Q_AWAY)
-    p_away = cell.robot.X_WL(GRASP_TARGET_LINK)[:3, 3]
+    p_away = cell.robot.X_WT()[:3, 3]
     cell.robot.set_q(Q_HOME)
-    p_home = cell.robot.X_WL(GRASP_TARGET_LINK)[:3, 3]
+    p_home = cell.robot.X_WT()[:3, 3]
     middle = 0.5 * (p_home + p_away)
     shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.04, 0.04, 0.04], physicsClientId=cell.client)
     cell.bodies["obstacle"] = p.createMultiBody(0.0, shape, basePosition=middle.tolist(), physicsClientId=cell.client)

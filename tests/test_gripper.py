@@ -11,7 +11,7 @@ from kpam_bt.motion.gripper import Gripper
 from kpam_bt.motion.trajectory import panda_speed_limits, trajectory_through_waypoints
 from kpam_bt.transforms import from_pos_quat, inv, make_X, to_pos_quat
 from kpam_bt.world.cell import Cell
-from kpam_bt.world.robot import FINGER_JOINTS, GRASP_TARGET_LINK, HAND_LINK, HOME_Q
+from kpam_bt.world.robot import FINGER_JOINTS, HAND_LINK, HOME_Q
 
 BOX_HALF_EXTENTS_M = (0.02, 0.025, 0.03)  # 5 cm between the fingers (the hand's y axis)
 BOX_MASS_KG = 0.3
@@ -31,7 +31,7 @@ def cell():
 
 def _box_between_fingers(cell: Cell) -> int:
     """A 5 cm box centred between the open fingers at HOME_Q, standing on a pedestal (bodies['pedestal'])."""
-    X_WT = cell.robot.X_WL(GRASP_TARGET_LINK)
+    X_WT = cell.robot.X_WT()
     R = X_WT[:3, :3]
     R_WB = np.column_stack([R[:, 0], R[:, 1], np.cross(R[:, 0], R[:, 1])])
     box = _box(cell.client, make_X(R_WB, X_WT[:3, 3]), BOX_HALF_EXTENTS_M, BOX_MASS_KG)
@@ -111,7 +111,7 @@ def test_a_lifted_box_stays_held_while_the_arm_moves_and_drops_when_opened(cell)
     print(f"slip of the held box in the hand: {1000 * np.linalg.norm(slip):.2f} mm")
     assert np.linalg.norm(slip) < 0.005  # m
     box_z = p.getBasePositionAndOrientation(box, physicsClientId=cell.client)[0][2]
-    assert box_z > cell.robot.X_WL(GRASP_TARGET_LINK)[2, 3] - 0.01 > 0.4  # it went up with the hand
+    assert box_z > cell.robot.X_WT()[2, 3] - 0.01 > 0.4  # it went up with the hand
 
     gripper.open()
     assert _finish(gripper).state is ExecutionState.DONE

@@ -10,7 +10,7 @@ import pytest
 from kpam_bt.motion.path_check import ATTACHED, Allowance, AttachedBody, PathCheckConfig, PathChecker, PathInCollision
 from kpam_bt.transforms import from_pos_quat, inv, make_X, to_pos_quat
 from kpam_bt.world.cell import Cell
-from kpam_bt.world.robot import GRASP_TARGET_LINK, HAND_LINK
+from kpam_bt.world.robot import HAND_LINK
 
 # The hand pointing down, the tool 0.39 m (Q_LOW) and 0.72 m (Q_HIGH) above the table at (0.45..0.48, 0.03).
 Q_LOW = np.array([0.0523, -0.2563, 0.0174, -2.1855, 0.0063, 1.9268, 0.8546])
@@ -38,7 +38,7 @@ def test_a_path_through_the_pillar_is_refused_naming_it_and_one_above_passes(cel
     pillar_top_m = 2 * PILLAR_HALF_EXTENTS_M[2]
     for q in (Q_LOW, Q_HIGH):
         cell.robot.set_q(q)
-        tool_z = cell.robot.X_WL(GRASP_TARGET_LINK)[2, 3]
+        tool_z = cell.robot.X_WT()[2, 3]
         assert (tool_z < pillar_top_m - 0.05) if q is Q_LOW else (tool_z > pillar_top_m + 0.15)
     with PathChecker(cell.robot, cell.bodies) as checker:
         refused = checker.check([Q_LOW, Q_LOW_SWUNG])
@@ -109,7 +109,7 @@ def test_a_held_object_must_clear_the_obstacles_itself(cell):
     with PathChecker(cell.robot, cell.bodies) as checker:
         assert checker.check([Q_HIGH, Q_HIGH_SWUNG]).collision_free
     cell.robot.set_q(Q_HIGH)
-    X_WT = cell.robot.X_WL(GRASP_TARGET_LINK)
+    X_WT = cell.robot.X_WT()
     X_WB = make_X(X_WT[:3, :3], X_WT[:3, 3] + np.array([0.0, 0.0, -0.3]))
     cell.bodies["bar"] = _box(cell.client, X_WB, (0.02, 0.02, 0.3), mass_kg=0.1)
     X_HO = inv(cell.robot.X_WL(HAND_LINK)) @ from_pos_quat(*p.getBasePositionAndOrientation(cell.bodies["bar"], physicsClientId=cell.client))
@@ -120,7 +120,7 @@ def test_a_held_object_must_clear_the_obstacles_itself(cell):
 
 def test_allowances_apply_only_where_they_are_given(cell):
     cell.robot.set_q(Q_LOW)
-    X_WT = cell.robot.X_WL(GRASP_TARGET_LINK)
+    X_WT = cell.robot.X_WT()
     cell.bodies["object"] = _box(cell.client, X_WT, (0.02, 0.035, 0.02))  # touching both open fingers
     cell.robot.set_q(Q_HIGH)
     fingers = ("panda_leftfinger", "panda_rightfinger")

@@ -21,7 +21,7 @@ import numpy as np
 import pybullet as p
 
 from kpam_bt.motion.trajectory import JointTrajectory
-from kpam_bt.world.robot import ARM_JOINTS, FINGER_JOINTS, Robot
+from kpam_bt.world.robot import ARM_JOINTS, Robot
 
 
 class ExecutionState(enum.Enum):
@@ -65,7 +65,7 @@ class TrajectoryExecution:
 
     ``allowed_contact_bodies`` are body ids the robot (and the held body) may touch (a grasped
     object, the object being grasped); the held body always may. Any other contact of the robot,
-    including self contact (but not the two fingers closed on each other), or of ``held_body`` with anything but the robot, fails the execution. ``body_names`` maps names to
+    including self contact, or of ``held_body`` with anything but the robot, fails the execution. ``body_names`` maps names to
     body ids (a cell's ``bodies``) so failures name what was hit.
     """
 
@@ -160,8 +160,7 @@ class TrajectoryExecution:
         reports = []
         threshold = self.config.contact_force_threshold_N
         for c in p.getContactPoints(bodyA=robot, physicsClientId=client):
-            fingers_on_each_other = c[2] == robot and {c[3], c[4]} == set(FINGER_JOINTS)  # a gripper closed on nothing
-            if c[2] not in self._allowed and c[9] >= threshold and not fingers_on_each_other:
+            if c[2] not in self._allowed and c[9] >= threshold:
                 other = "self:" + self.robot.link_names[c[4]] if c[2] == robot else self._name(c[2])
                 reports.append(ContactReport(self.robot.link_names[c[3]] if c[3] >= 0 else "base", other, c[9]))
         if self._held_body is not None:

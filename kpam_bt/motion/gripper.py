@@ -4,13 +4,12 @@ Each finger is a prismatic joint driven by a pybullet POSITION_CONTROL motor who
 at the requested grip force, so closing on an object squeezes it with that force per finger and
 the motors keep squeezing while the arm moves (the arm's execution never commands the fingers).
 
-The URDF's mimic joint (the right finger follows the left) is made real with a gear constraint
-between the fingers, so they stay symmetric about the hand and a gripped object cannot drift along
-the closing axis.
+The fingers stay symmetric through the gear constraint `Robot.load` adds (the URDF's mimic joint),
+and they do not collide with each other, so closing on nothing closes them fully.
 
-A grasp is detected from two measurements: the opening is neither fully closed (pads touching each
-other; about 1.5 mm measured) nor at the width the hand was opened to (something stopped the
-fingers), and both finger links touch the object. A 3 mm mug wall squeezed with 40 N measures 2.7 mm.
+A grasp is detected from two measurements: the opening is neither fully closed nor at the width the
+hand was opened to (something stopped the fingers), and both finger links touch the object. A 3 mm
+mug wall squeezed with 40 N measures 2.7 mm.
 """
 
 from __future__ import annotations
@@ -31,24 +30,8 @@ class GripperConfig:
     still_speed_m_s: float = 0.001  # both fingers slower than this ...
     still_steps: int = 12  # ... for this many consecutive steps: the fingers have stopped
     timeout_s: float = 2.0  # a motion still going after this fails
-    closed_width_m: float = 0.002  # narrower than this (or the pads touching each other): closed on nothing
+    closed_width_m: float = 0.002  # narrower than this: closed on nothing
     blocked_margin_m: float = 0.004  # this much short of the commanded opening: something is in the way
-
-
-FINGER_COUPLING_MAX_FORCE_N = 100.0
-
-
-def couple_fingers(robot: Robot) -> None:
-    """Add the gear constraint that keeps both fingers at the same opening, once per robot."""
-    client, body = robot.client, robot.body
-    for index in range(p.getNumConstraints(physicsClientId=client)):
-        info = p.getConstraintInfo(p.getConstraintUniqueId(index, physicsClientId=client), physicsClientId=client)
-        if info[0] == body and info[2] == body and info[4] == p.JOINT_GEAR and {info[1], info[3]} == set(FINGER_JOINTS):
-            return
-    gear = p.createConstraint(
-        body, FINGER_JOINTS[0], body, FINGER_JOINTS[1], p.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0], physicsClientId=client
-    )
-    p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=FINGER_COUPLING_MAX_FORCE_N, physicsClientId=client)
 
 
 @dataclass(frozen=True)
@@ -76,7 +59,6 @@ class Gripper:
     def __init__(self, robot: Robot, config: GripperConfig = GripperConfig()):
         self.robot = robot
         self.config = config
-        couple_fingers(robot)
         self._dt_s = float(p.getPhysicsEngineParameters(physicsClientId=robot.client)["fixedTimeStep"])
         self._opened_to_m = self.width_m()
         self._start_motion()
@@ -122,12 +104,7 @@ class Gripper:
             len(p.getContactPoints(self.robot.body, body, linkIndexA=finger, physicsClientId=self.robot.client)) > 0
             for finger in FINGER_JOINTS
         )
-        fingers_touch = bool(
-            p.getContactPoints(
-                self.robot.body, self.robot.body, linkIndexA=FINGER_JOINTS[0], linkIndexB=FINGER_JOINTS[1], physicsClientId=self.robot.client
-            )
-        )
-        if width <= self.config.closed_width_m or fingers_touch:
+        if width <= self.config.closed_width_m:
             reason = f"fingers closed ({1000 * width:.1f} mm): nothing between them"
         elif width >= self._opened_to_m - self.config.blocked_margin_m:
             reason = f"fingers still open ({1000 * width:.1f} mm)"

@@ -6,8 +6,18 @@ its joints 0..11: the 7 arm joints are 0..6, the fingers (``panda_finger_joint1/
 0..0.04 m each, opening along the hand's y axis) are 9 and 10; link 8 is ``panda_hand``, whose +z
 axis is the approach axis.
 
+The tool frame T (the grasp point between the finger pads) is ``panda_hand`` moved by
+``kpam_bt.motion.kinematics.X_HT`` (0.1034 m along z, measured from the finger meshes), the same
+frame the Pinocchio model and IK use. The URDF's own ``panda_grasptarget`` link (0.105 m) is not
+used anywhere, so one tool frame serves planning, execution and checks.
+
 Self collision is on (adjacent links excluded); the pair ``panda_link7``/``panda_hand`` overlaps by
-construction (they are welded through the massless ``panda_link8``) and is excluded too.
+construction (they are welded through the massless ``panda_link8``) and is excluded too, and so is
+the finger/finger pair: pads closed on each other are the hand's business, not a collision.
+
+The URDF's mimic joint (the right finger follows the left) is made real with a gear constraint
+between the fingers, added on load, so they stay symmetric about the hand and a gripped object
+cannot drift along the closing axis.
 """
 
 from __future__ import annotations
@@ -25,8 +35,8 @@ PANDA_URDF = "franka_panda/panda.urdf"
 ARM_JOINTS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6)
 FINGER_JOINTS: tuple[int, int] = (9, 10)
 HAND_LINK = 8
-GRASP_TARGET_LINK = 11
 FINGER_MAX_OPENING_M = 0.04  # per finger; the gripper opens to twice this
+FINGER_COUPLING_MAX_FORCE_N = 100.0  # the gear constraint that keeps both fingers at the same opening
 
 # Home: the wrist camera (kpam_bt/world/camera.py WristMount) 0.45 m above the centre of the object
 # start area (layout.object_start), looking straight down, image top away from the robot. Found
@@ -67,6 +77,11 @@ class Robot:
             physicsClientId=client,
         )
         p.setCollisionFilterPair(body, body, 6, HAND_LINK, 0, physicsClientId=client)
+        p.setCollisionFilterPair(body, body, FINGER_JOINTS[0], FINGER_JOINTS[1], 0, physicsClientId=client)
+        gear = p.createConstraint(
+            body, FINGER_JOINTS[0], body, FINGER_JOINTS[1], p.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0], physicsClientId=client
+        )
+        p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=FINGER_COUPLING_MAX_FORCE_N, physicsClientId=client)
         for finger in FINGER_JOINTS:
             p.changeDynamics(
                 body,
@@ -133,3 +148,9 @@ class Robot:
     def X_WHand(self) -> np.ndarray:
         """The pose of ``panda_hand`` in the world (4x4); +z is the approach axis, fingers open along y."""
         return self.X_WL(HAND_LINK)
+
+    def X_WT(self) -> np.ndarray:
+        """The pose of the tool frame T (between the finger pads, kinematics.X_HT) in the world (4x4)."""
+        from kpam_bt.motion.kinematics import X_HT
+
+        return self.X_WHand() @ X_HT
