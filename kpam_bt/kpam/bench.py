@@ -1,0 +1,133 @@
+"""`kpam-bt bench solver [--json] [--count N] [--seed S]`: our SQP against SLSQP (and Drake) on the same problems.
+
+Per shipped task, N random keypoint sets (`kpam_bt.kpam.sampling`); each is solved by our solver
+on a problem built once, then by SciPy SLSQP from the same start (its time includes building its
+reference problem and that start), then by Drake when pydrake is installed, so machine load hits
+all solvers alike. A solve succeeds when it reports success and violates no constraint by more
+than 1e-6. Costs are compared with the reference's own formulas. With --json the last line is
+{"tasks": {TASK: {"ours": {"median_ms", "p99_ms", "success_rate"}, "slsqp": {...},
+"drake": {...} or null, "speedup_vs_slsqp", "cost_gap_vs_slsqp"}}}; the gap is our cost minus
+SLSQP's, averaged over problems both solved (negative: ours is lower).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kpam_bt.errors import UserInputError
+from kpam_bt.kpam.problem import build_problem
+from kpam_bt.kpam.sampling import random_keypoints_W
+from kpam_bt.kpam.slsqp import reference_problem, solve_slsqp
+from kpam_bt.kpam.solver import initial_guess, solve_problem
+from kpam_bt.task import load_task, shipped_tasks
+
+DEFAULT_COUNT = 1000
+VIOLATION_TOL = 1e-6
+
+
+@dataclass
+class _Series:
+    """Times, successes and costs of one solver over a task's problems."""
+
+    times_s: list[float] = field(default_factory=list)
+    ok: list[bool] = field(default_factory=list)
+    costs: list[float] = field(default_factory=list)
+
+    def add(self, time_s: float, ok: bool, cost: float) -> None:
+        self.times_s.append(time_s)
+        self.ok.append(ok)
+        self.costs.append(cost)
+
+    def summary(self) -> dict[str, float]:
+        times_ms = 1e3 * np.array(self.times_s)
+        return {
+            "median_ms": float(np.median(times_ms)),
+            "p99_ms": float(np.percentile(times_ms, 99)),
+            "success_rate": float(np.mean(self.ok)),
+        }
+
+
+def _drake_solver():
+    """Drake's solve function when pydrake is installed (the optional `bench` extra), else None."""
+    if importlib.util.find_spec("pydrake") is None:
+        return None
+    from kpam_bt.kpam.drake_reference import solve_drake
+
+    return solve_drake
+
+
+def bench_task(name: str, count: int, seed: int) -> dict:
+    task = load_task(name)
+    problem = build_problem(task.kpam)
+    rng = np.random.default_rng([seed, shipped_tasks().index(name)])
+    solve_drake = _drake_solver()
+    ours, slsqp, drake = _Series(), _Series(), _Series()
+    worst_violation = 0.0
+    for _ in range(count):
+        keypoints = random_keypoints_W(task.category, rng)
+        solution = solve_problem(problem, keypoints)
+        start_s = time.perf_counter()
+        start_T = initial_guess(problem, keypoints)
+        reference = reference_problem(task.kpam, keypoints)
+        result = solve_slsqp(reference, start_T)
+        slsqp_s = time.perf_counter() - start_s
+        ours_cost = reference.cost(solution.T_action[:3, :3], solution.T_action[:3, 3])
+        ours.add(solution.solve_time_s, solution.status == "optimal" and solution.max_violation <= VIOLATION_TOL,
+                 ours_cost)
+        slsqp.add(slsqp_s, result.success and result.max_violation <= VIOLATION_TOL, result.cost)
+        worst_violation = max(worst_violation, solution.max_violation)
+        if solve_drake is not None:
+            drake_result = solve_drake(task.kpam, keypoints, start_T)
+            drake.add(drake_result.solve_time_s, drake_result.success and drake_result.max_violation <= VIOLATION_TOL,
+                      drake_result.cost)
+    both = np.array(ours.ok) & np.array(slsqp.ok)
+    gaps = np.array(ours.costs)[both] - np.array(slsqp.costs)[both]
+    ours_summary, slsqp_summary = ours.summary(), slsqp.summary()
+    return {
+        "ours": ours_summary,
+        "slsqp": slsqp_summary,
+        "drake": drake.summary() if solve_drake is not None else None,
+        "speedup_vs_slsqp": slsqp_summary["median_ms"] / ours_summary["median_ms"],
+        "cost_gap_vs_slsqp": float(gaps.mean()) if gaps.size else None,
+        # beyond the contract, for the table: the worst gap and our worst violation
+        "_max_cost_gap": float(gaps.max()) if gaps.size else None,
+        "_max_violation": worst_violation,
+    }
+
+
+def _table(results: dict[str, dict], count: int) -> str:
+    lines = [
+        f"kPAM solver benchmark: {count} random problems per task",
+        "",
+        "| task | ours median / p99 [ms] | SLSQP median / p99 [ms] | Drake median / p99 [ms] | speedup vs SLSQP "
+        "| success ours / SLSQP | mean (max) cost gap vs SLSQP | our max violation |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results.items():
+        o, s, d = r["ours"], r["slsqp"], r["drake"]
+        drake_text = f"{d['median_ms']:.3f} / {d['p99_ms']:.3f}" if d else "not installed"
+        gap = "n/a" if r["cost_gap_vs_slsqp"] is None else f"{r['cost_gap_vs_slsqp']:.1e} ({r['_max_cost_gap']:.1e})"
+        lines.append(
+            f"| {name} | {o['median_ms']:.3f} / {o['p99_ms']:.3f} | {s['median_ms']:.2f} / {s['p99_ms']:.2f} "
+            f"| {drake_text} | {r['speedup_vs_slsqp']:.1f}x | {o['success_rate']:.1%} / {s['success_rate']:.1%} "
+            f"| {gap} | {r['_max_violation']:.1e} |"
+        )
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    count = DEFAULT_COUNT if args.count is None else args.count
+    if count < 1:
+        raise UserInputError(f"--count: {count} must be at least 1")
+    results = {name: bench_task(name, count, args.seed) for name in shipped_tasks()}
+    print(_table(results, count))
+    if args.json:
+        contract = {name: {k: v for k, v in r.items() if not k.startswith("_")} for name, r in results.items()}
+        print(json.dumps({"tasks": contract}))
+    return 0

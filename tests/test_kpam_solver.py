@@ -1,0 +1,289 @@
+"""The SE(3) SQP solver: analytic cases, infeasibility, equivariance, preferences, the shipped tasks."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from kpam_bt.kpam.preference import MinimalRotation, ResidualPreference
+from kpam_bt.kpam.problem import KeypointsError, approach_transform, build_problem
+from kpam_bt.kpam.sampling import mug_keypoints_O, random_keypoints_W, shoe_keypoints_O
+from kpam_bt.kpam.slsqp import reference_problem, solve_slsqp
+from kpam_bt.kpam.solver import SolverSettings, initial_guess, solve_kpam, solve_problem
+from kpam_bt.kpam.spec import (
+    AxisAlignment,
+    AxisOrthogonal,
+    AxisParallel,
+    HalfSpace,
+    KpamSpec,
+    PointToPlane,
+    PointToPoint,
+    RelativePosition,
+)
+from kpam_bt.task import load_task
+from kpam_bt.transforms import inv, make_X, transform_points
+from kpam_bt.world.layout import CellLayout, RackLayout, fixture_frames
+
+MUG = ("top_center", "bottom_center", "handle_center")
+
+
+def spec(costs=(), constraints=(), keypoints=MUG) -> KpamSpec:
+    return KpamSpec("mug", keypoints, tuple(costs), tuple(constraints))
+
+
+def mug_W(rng: np.random.Generator | None = None, X_WO: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """A fixed mug (10 cm tall, handle 5.5 cm out) at pose X_WO, or at a random pose."""
+    keypoints_O = {"bottom_center": np.zeros(3), "top_center": np.array([0, 0, 0.10]),
+                   "handle_center": np.array([0.055, 0, 0.05])}
+    if X_WO is None:
+        X_WO = make_X(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-0.5, 0.5, 3))
+    return {name: transform_points(X_WO, p) for name, p in keypoints_O.items()}
+
+
+def moved(T: np.ndarray, keypoints: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {name: transform_points(T, p) for name, p in keypoints.items()}
+
+
+def test_one_point_constraint_gives_a_pure_translation():
+    keypoints = mug_W(np.random.default_rng(1))
+    target = np.array([0.4, -0.2, 0.3])
+    problem = build_problem(spec(constraints=[PointToPoint("constraints[0]", "handle_center", tuple(target))]))
+    solution = solve_problem(problem, keypoints)
+    assert solution.status == "optimal"
+    np.testing.assert_allclose(solution.T_action[:3, :3], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(solution.T_action[:3, 3], target - keypoints["handle_center"], atol=1e-12)
+
+
+def test_axis_alignment_gives_the_known_rotation():
+    """From the identity, the SQP finds the axis-aligning rotation; the minimal-rotation preference
+    then picks, among all of them, the smallest: about u x t by the angle between u and t. The
+    paper's axis cost (1 - <t, R a>)^2 is quartic in the angle at its zero, so the cost reaches
+    1e-12 while the angle is still ~1e-4 rad off: the rotation is checked to 1e-3."""
+    keypoints = mug_W(np.random.default_rng(2))
+    u = keypoints["top_center"] - keypoints["bottom_center"]
+    u /= np.linalg.norm(u)
+    target_axis = np.array([1.0, 0.0, 0.0])
+    problem = build_problem(spec(
+        costs=[AxisAlignment("costs[0]", ("bottom_center", "top_center"), tuple(target_axis))],
+        constraints=[PointToPoint("constraints[0]", "bottom_center", tuple(keypoints["bottom_center"]))],
+    ))
+    solution = solve_problem(problem, keypoints, initial_T=np.eye(4), preference=MinimalRotation())
+    assert solution.status == "optimal" and solution.cost < 1e-12
+    axis = np.cross(u, target_axis)
+    expected = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.arccos(u @ target_axis)).as_matrix()
+    np.testing.assert_allclose(solution.T_action[:3, :3], expected, atol=1e-3)
+    np.testing.assert_allclose(transform_points(solution.T_action, keypoints["bottom_center"]),
+                               keypoints["bottom_center"], atol=1e-9)
+
+
+def test_inactive_half_space_changes_nothing_and_an_active_one_holds_with_equality():
+    keypoints = mug_W(np.random.default_rng(3))
+    costs = [PointToPoint("costs[0]", "bottom_center", (0.5, 0.0, 0.0)),
+             PointToPoint("costs[1]", "top_center", (0.5, 0.0, 0.1)),
+             PointToPoint("costs[2]", "handle_center", (0.555, 0.0, 0.05))]
+    free = solve_problem(build_problem(spec(costs)), keypoints)
+    assert free.cost < 1e-20  # the targets are the mug itself, moved
+
+    far = HalfSpace("constraints[0]", MUG, (0.0, 0.0, -1.0), 1.0)  # z >= -1: inactive
+    inactive = solve_problem(build_problem(spec(costs, [far])), keypoints)
+    np.testing.assert_allclose(inactive.T_action, free.T_action, atol=1e-9)
+    assert inactive.cost == pytest.approx(free.cost, abs=1e-15)
+
+    floor = HalfSpace("constraints[0]", MUG, (0.0, 0.0, -1.0), -0.02)  # z >= 0.02 cuts the optimum
+    active = solve_problem(build_problem(spec(costs, [floor])), keypoints)
+    assert active.status == "optimal" and active.cost > 1e-6
+    lowest = min(transform_points(active.T_action, p)[2] for p in keypoints.values())
+    assert lowest == pytest.approx(0.02, abs=1e-8)
+    reference = solve_slsqp(reference_problem(spec(costs, [floor]), keypoints), initial_guess(build_problem(
+        spec(costs, [floor])), keypoints))
+    assert active.cost == pytest.approx(reference.cost, abs=1e-9)
+
+
+@pytest.mark.parametrize("second", [
+    PointToPoint("constraints[1]", "handle_center", (0.3, 0.1, 0.2)),
+    HalfSpace("constraints[1]", ("handle_center",), (0.0, 0.0, -1.0), -0.35),  # z >= 0.35
+])
+def test_contradictory_constraints_are_infeasible_naming_both(second):
+    first = PointToPoint("constraints[0]", "handle_center", (0.3, 0.1, 0.3))
+    problem = build_problem(spec(costs=[PointToPoint("costs[0]", "top_center", (0.3, 0.1, 0.4))],
+                                 constraints=[first, second]))
+    solution = solve_problem(problem, mug_W(np.random.default_rng(4)))
+    assert solution.status == "infeasible"
+    assert solution.conflicting == (first.describe(), second.describe())
+    assert solution.max_violation > 1e-3
+    assert "constraints[0] (point_to_point handle_center) conflicts with constraints[1]" in solution.message
+
+
+def test_equivariance_moving_keypoints_and_fixtures_moves_T_action():
+    """Object moved by X_1 and every fixture frame by X_2: T_action' = X_2 T_action X_1^-1."""
+    rng = np.random.default_rng(5)
+    task = load_task("mug_on_rack")
+    frames = fixture_frames()
+    keypoints = random_keypoints_W("mug", rng)
+    base = solve_kpam(task.kpam, keypoints, frames=frames)
+    for _ in range(5):
+        X_1 = make_X(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-0.3, 0.3, 3))
+        X_2 = make_X(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-0.3, 0.3, 3))
+        frames_2 = {name: X_2 @ X for name, X in frames.items()}
+        solution = solve_kpam(task.kpam, moved(X_1, keypoints), frames=frames_2)
+        assert solution.status == "optimal"
+        assert solution.cost == pytest.approx(base.cost, rel=1e-9, abs=1e-14)
+        np.testing.assert_allclose(solution.T_action, X_2 @ base.T_action @ inv(X_1), atol=1e-8)
+
+
+def test_moving_a_fixture_moves_the_target():
+    task = load_task("mug_on_rack")
+    keypoints = random_keypoints_W("mug", np.random.default_rng(6))
+    layout = CellLayout(rack=RackLayout(post_xy=(0.30, 0.50), yaw_rad=-2.0))
+    frames = fixture_frames(layout)
+    solution = solve_kpam(task.kpam, keypoints, frames=frames)
+    expected = transform_points(frames["rack/peg_base"], np.array([0.06, 0.0, 0.0]))
+    np.testing.assert_allclose(transform_points(solution.T_action, keypoints["handle_center"]), expected, atol=1e-9)
+
+
+def test_every_constraint_kind_agrees_with_slsqp():
+    """A spec using every term kind, on random mugs: feasible, and the same optimum as SLSQP.
+
+    Several curved constraints active at once (a tolerance ball, axis cones) slow the
+    Gauss-Newton SQP to tens of iterations, so this test allows 200."""
+    full = spec(
+        costs=[PointToPoint("costs[0]", "bottom_center", (0.5, 0.0, 0.10), weight=2.0),
+               PointToPlane("costs[1]", ("top_center", "handle_center"), (0.0, 1.0, 0.0), 0.02),
+               AxisAlignment("costs[2]", ("bottom_center", "top_center"), (0.0, 0.6, 0.8), weight=0.5)],
+        constraints=[PointToPoint("constraints[0]", "handle_center", (0.52, 0.0, 0.15), tolerance_m=0.03),
+                     HalfSpace("constraints[1]", MUG, (0.0, 0.0, -1.0), -0.12),
+                     RelativePosition("constraints[2]", "handle_center", "bottom_center", (0.0, 0.0, -1.0), -0.03),
+                     AxisAlignment("constraints[3]", ("bottom_center", "top_center"), (0.0, 0.0, 1.0), tolerance=0.2),
+                     AxisParallel("constraints[4]", ("bottom_center", "handle_center"), (0.0, 0.0, 1.0), 0.8),
+                     AxisOrthogonal("constraints[5]", ("bottom_center", "top_center"), (1.0, 0.0, 0.0), 0.05)],
+    )
+    problem = build_problem(full)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        keypoints = random_keypoints_W("mug", rng)
+        ours = solve_problem(problem, keypoints, settings=SolverSettings(max_iterations=200))
+        reference_spec = reference_problem(full, keypoints)
+        reference = solve_slsqp(reference_spec, initial_guess(problem, keypoints))
+        assert ours.status == "optimal" and ours.max_violation <= 1e-6
+        assert reference_spec.cost(ours.T_action[:3, :3], ours.T_action[:3, 3]) == pytest.approx(ours.cost, abs=1e-12)
+        if reference.success and reference.max_violation <= 1e-6:
+            assert ours.cost <= reference.cost + 1e-6
+
+
+@pytest.mark.parametrize("name", ["mug_on_shelf", "mug_on_rack", "shoe_on_rack"])
+def test_agrees_with_slsqp_on_200_random_instances(name):
+    task = load_task(name)
+    problem = build_problem(task.kpam)
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        keypoints = random_keypoints_W(task.category, rng)
+        ours = solve_problem(problem, keypoints)
+        reference_spec = reference_problem(task.kpam, keypoints)
+        reference = solve_slsqp(reference_spec, initial_guess(problem, keypoints))
+        assert ours.status == "optimal" and ours.max_violation <= 1e-6
+        ours_cost = reference_spec.cost(ours.T_action[:3, :3], ours.T_action[:3, 3])
+        assert ours_cost == pytest.approx(ours.cost, abs=1e-12)  # our reported cost is the spec's cost
+        if reference.success and reference.max_violation <= 1e-6:
+            assert abs(ours_cost - reference.cost) <= 1e-6
+
+
+def test_mug_on_rack_hangs_the_mug_as_it_would_hang():
+    task = load_task("mug_on_rack")
+    problem = build_problem(task.kpam)
+    X_WP = fixture_frames()["rack/peg_base"]
+    peg_W = X_WP[:3, 0]
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        keypoints_O = mug_keypoints_O(rng)
+        X_WO = make_X(Rotation.from_euler("z", rng.uniform(-np.pi, np.pi)).as_matrix(), [0.5, 0.0, 0.0])
+        keypoints = moved(X_WO, keypoints_O)
+        solution = solve_problem(problem, keypoints)
+        placed = moved(solution.T_action, keypoints)
+        np.testing.assert_allclose(placed["handle_center"], transform_points(X_WP, [0.06, 0.0, 0.0]), atol=1e-9)
+        axis = placed["top_center"] - placed["bottom_center"]
+        axis /= np.linalg.norm(axis)
+        assert abs(axis[2]) < 0.35  # roughly horizontal
+        assert abs(axis @ peg_W) < 0.2  # across the peg
+        body_middle = (placed["top_center"] + placed["bottom_center"]) / 2
+        assert body_middle[2] < placed["handle_center"][2] - 0.02  # the body hangs below the handle
+        T_approach = approach_transform(problem, solution.T_action)
+        handle_approach = transform_points(T_approach, keypoints["handle_center"])
+        np.testing.assert_allclose(handle_approach - placed["handle_center"], 0.10 * peg_W, atol=1e-12)
+
+
+def test_shoe_on_rack_puts_the_shoe_upright_on_the_surface():
+    task = load_task("shoe_on_rack")
+    problem = build_problem(task.kpam)
+    surface_z = fixture_frames()["shoe_rack/surface"][2, 3]
+    rng = np.random.default_rng(10)
+    for _ in range(20):
+        keypoints_O = shoe_keypoints_O(rng)
+        X_WO = make_X(Rotation.random(random_state=rng).as_matrix(), [0.5, 0.1, 0.1])
+        placed = moved(solve_problem(problem, moved(X_WO, keypoints_O)).T_action, moved(X_WO, keypoints_O))
+        assert min(p[2] for p in placed.values()) >= surface_z + 0.002 - 1e-9
+        for name in ("ball_bottom", "heel_bottom"):
+            assert placed[name][2] == pytest.approx(surface_z + 0.003, abs=0.002)
+        assert placed["heel_top"][2] - placed["heel_bottom"][2] > 0.9 * keypoints_O["heel_top"][2]  # upright
+
+
+def test_mug_on_shelf_yaw_follows_a_preference_without_changing_the_spec():
+    task = load_task("mug_on_shelf")
+    problem = build_problem(task.kpam)
+    keypoints = random_keypoints_W("mug", np.random.default_rng(11))
+    keypoints["handle_center"] = keypoints["bottom_center"] + np.array([0.05, 0.02, 0.03])
+    plain = solve_problem(problem, keypoints)
+    handle_offset = keypoints["handle_center"] - keypoints["bottom_center"]
+
+    def handle_towards_minus_y(T: np.ndarray) -> np.ndarray:
+        direction = T[:3, :3] @ handle_offset
+        return direction[:2] / np.linalg.norm(direction[:2]) - np.array([0.0, -1.0])
+
+    preferred = solve_problem(problem, keypoints, preference=ResidualPreference(handle_towards_minus_y))
+    assert preferred.status == "optimal"
+    assert preferred.cost == pytest.approx(plain.cost, abs=1e-12) and preferred.max_violation < 1e-9
+    direction = preferred.T_action[:3, :3] @ handle_offset
+    np.testing.assert_allclose(direction[:2] / np.linalg.norm(direction[:2]), [0.0, -1.0], atol=1e-4)
+    np.testing.assert_allclose(transform_points(preferred.T_action, keypoints["bottom_center"]),
+                               transform_points(plain.T_action, keypoints["bottom_center"]), atol=1e-9)
+
+    minimal = solve_problem(problem, keypoints, preference=MinimalRotation())
+    angle = lambda T: np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec())  # noqa: E731
+    assert minimal.cost == pytest.approx(plain.cost, abs=1e-12)
+    assert angle(minimal.T_action) <= angle(plain.T_action) + 1e-9
+    assert angle(minimal.T_action) <= angle(preferred.T_action) + 1e-9
+
+
+def test_a_preference_cannot_move_what_the_spec_fixes():
+    task = load_task("mug_on_rack")
+    problem = build_problem(task.kpam)
+    keypoints = random_keypoints_W("mug", np.random.default_rng(12))
+    plain = solve_problem(problem, keypoints)
+    preferred = solve_problem(problem, keypoints, preference=MinimalRotation(weight=1.0))
+    np.testing.assert_allclose(preferred.T_action, plain.T_action, atol=1e-9)
+
+
+def test_bad_keypoints_are_user_errors():
+    problem = build_problem(load_task("mug_on_rack").kpam)
+    keypoints = mug_W(np.random.default_rng(13))
+    with pytest.raises(KeypointsError, match="keypoints: missing handle_center"):
+        solve_problem(problem, {k: v for k, v in keypoints.items() if k != "handle_center"})
+    with pytest.raises(KeypointsError, match=r"keypoints.top_center: \[1, 2\] is not a finite"):
+        solve_problem(problem, {**keypoints, "top_center": [1, 2]})
+    shelf = build_problem(load_task("mug_on_shelf").kpam)
+    with pytest.raises(KeypointsError, match="joins two keypoints at the same position"):
+        solve_problem(shelf, {**keypoints, "top_center": keypoints["bottom_center"]})
+
+
+def test_solution_reports_each_term():
+    task = load_task("shoe_on_rack")
+    solution = solve_kpam(task.kpam, random_keypoints_W("shoe", np.random.default_rng(14)))
+    assert set(solution.residuals) == {t.where for t in task.kpam.terms}
+    assert sum(solution.residuals[c.where] for c in task.kpam.costs) == pytest.approx(solution.cost, rel=1e-12)
+    assert solution.residuals["constraints[0]"] == solution.max_violation
+    assert 0 < solution.solve_time_s < 1.0 and solution.iterations >= 1
+    with pytest.raises(AttributeError):
+        solution.status = "optimal"  # frozen
+    assert replace(solution, status="x").status == "x"
