@@ -1,5 +1,8 @@
 """Scripted mock skills with the data-flow contract of the real ones (shared by the tree, executive and registry tests).
 
+The inputs the real PlanGrasp and Grasp added to the first contracts (the cloud, the keypoints for the held
+object) are optional here, so that the miswiring test of test_trees.py counts the problems it was written for.
+
 A mock's per-tick outcomes come from ``Resources.extras["script"]``: a mapping of tree node
 name -> list of outcomes (a Status, or an ErrorCode to fail with), consumed one per update;
 an exhausted or missing script means SUCCESS. On SUCCESS a mock writes every declared output
@@ -36,6 +39,10 @@ class HeldGrasp:
 
 class Pose:
     """Stands in for a 4x4 pose."""
+
+
+class Points:
+    """Stands in for an (N, 3) point cloud."""
 
 
 @dataclass(frozen=True)
@@ -84,7 +91,12 @@ def _port(data_type: type, doc: str, **kwargs: Any) -> PortInformation:
 
 
 _CONTRACTS: dict[str, tuple[str, dict, dict, set]] = {
-    "Perceive": ("Capture a view and detect keypoints.", {}, {"keypoints_view": _port(Keypoints, "this view's keypoints")}, {E.NO_OBJECT}),
+    "Perceive": (
+        "Capture a view and detect keypoints.",
+        {},
+        {"keypoints_view": _port(Keypoints, "this view's keypoints"), "object_points": _port(Points, "the round's cloud")},
+        {E.NO_OBJECT},
+    ),
     "FuseKeypoints": (
         "Fuse this round's views.",
         {"keypoints_view": _port(Keypoints, "this view's keypoints")},
@@ -92,7 +104,12 @@ _CONTRACTS: dict[str, tuple[str, dict, dict, set]] = {
         set(),
     ),
     "CheckKeypointConfidence": ("Check confidence.", {"keypoints": _port(Keypoints, "fused keypoints")}, {}, {E.LOW_CONFIDENCE}),
-    "MoveToViewpoint": ("Move the camera.", {}, {"viewpoint_index": _port(int, "viewpoints used")}, {E.EXHAUSTED, E.UNREACHABLE}),
+    "MoveToViewpoint": (
+        "Move the camera.",
+        {"object_points": _port(Points, "the cloud", required=False), "keypoint_views": _port(tuple, "views", required=False)},
+        {"viewpoint_index": _port(int, "viewpoints used")},
+        {E.EXHAUSTED, E.UNREACHABLE, E.COLLISION, E.TIMEOUT},
+    ),
     "SolveKpam": (
         "Solve kPAM.",
         {"keypoints": _port(Keypoints, "fused keypoints"), "kpam_solution_index": _port(int, "which solution", default_value=0)},
@@ -101,21 +118,30 @@ _CONTRACTS: dict[str, tuple[str, dict, dict, set]] = {
     ),
     "PlanGrasp": (
         "Plan grasps.",
-        {"keypoints": _port(Keypoints, "fused keypoints"), "kpam_solution": _port(Solution, "the action")},
+        {
+            "keypoints": _port(Keypoints, "fused keypoints"),
+            "kpam_solution": _port(Solution, "the action"),
+            "object_points": _port(Points, "the cloud", required=False),
+        },
         {"grasp_candidates": _port(tuple, "candidates")},
-        {E.NO_GRASP},
+        {E.NO_GRASP, E.LOW_CONFIDENCE},
     ),
     "Grasp": (
         "Grasp and lift.",
-        {"grasp_candidates": _port(tuple, "candidates"), "grasp_index": _port(int, "which candidate", default_value=0)},
+        {
+            "grasp_candidates": _port(tuple, "candidates"),
+            "grasp_index": _port(int, "which candidate", default_value=0),
+            "keypoints": _port(Keypoints, "fused keypoints", required=False),
+            "object_points": _port(Points, "the cloud", required=False),
+        },
         {"grasp": _port(HeldGrasp, "the executed grasp")},
         {E.UNREACHABLE, E.GRASP_FAILED, E.EXHAUSTED, E.COLLISION, E.TIMEOUT},
     ),
     "RePerceive": (
         "Look at the object in the hand.",
-        {"kpam_solution": _port(Solution, "the action"), "grasp": _port(HeldGrasp, "the grasp"), "keypoints": _port(Keypoints, "pre-grasp")},
+        {"kpam_solution": _port(Solution, "the action"), "grasp": _port(HeldGrasp, "the grasp")},
         {"action": _port(Solution, "corrected action")},
-        {E.GRASP_LOST, E.NO_OBJECT},
+        {E.GRASP_LOST, E.NO_OBJECT, E.UNREACHABLE, E.COLLISION, E.TIMEOUT, E.INFEASIBLE},
     ),
     "Approach": (
         "Move to the pre-place pose.",
@@ -123,7 +149,12 @@ _CONTRACTS: dict[str, tuple[str, dict, dict, set]] = {
         {"place_pose": _port(Pose, "X_WG goal")},
         {E.UNREACHABLE, E.GRASP_LOST, E.COLLISION, E.TIMEOUT},
     ),
-    "Place": ("Move straight to the goal.", {"place_pose": _port(Pose, "X_WG goal")}, {}, {E.UNREACHABLE, E.GRASP_LOST, E.COLLISION, E.TIMEOUT}),
+    "Place": (
+        "Move straight to the goal.",
+        {"place_pose": _port(Pose, "X_WG goal"), "grasp": _port(HeldGrasp, "the grasp")},
+        {},
+        {E.UNREACHABLE, E.GRASP_LOST, E.COLLISION, E.TIMEOUT},
+    ),
     "Release": ("Open the gripper.", {}, {}, {E.TIMEOUT}),
     "Retreat": ("Back off.", {}, {}, {E.UNREACHABLE, E.COLLISION, E.TIMEOUT}),
 }

@@ -16,6 +16,7 @@ Building resolves frames once; `keypoint_matrix` then takes a caller's keypoints
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -75,6 +76,7 @@ class KpamProblem:
     target_index: np.ndarray  # (n,) keypoint index of each point target, for a rigid fit
     target_W: np.ndarray  # (n, 3)
     target_weight: np.ndarray  # (n,) summing to 1: constraints count 1000 times a unit-weight cost
+    target_pinned: np.ndarray  # (n,) bool: the target is an exact point equality (tolerance_m 0)
     axis_targets: tuple[tuple[int, int, np.ndarray], ...]  # (from, to, t_W) to seed rotations
     approach_offset_W: np.ndarray | None  # distance * direction, world frame
     workspace: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
@@ -122,7 +124,7 @@ def build_problem(spec: KpamSpec, frames: Mapping[str, np.ndarray] | None = None
         raise UserInputError(f"frames {', '.join(missing)} are not given {choices(frames)}")
     rows = _RowBuilder(spec.keypoints)
     groups: dict[str, list] = {k: [] for k in ("cost", "eq", "ineq", "norm", "abs")}
-    point_targets: list[tuple[int, np.ndarray, float]] = []
+    point_targets: list[tuple[int, np.ndarray, float, bool]] = []
     axis_targets: list[tuple[int, int, np.ndarray]] = []
     terms = spec.terms
     for term_index, term in enumerate(terms):
@@ -131,7 +133,8 @@ def build_problem(spec: KpamSpec, frames: Mapping[str, np.ndarray] | None = None
         if isinstance(term, PointToPoint):
             c_W = X_WF[:3, :3] @ np.asarray(term.target) + X_WF[:3, 3]
             ids = [rows.add({term.keypoint: 1.0}, True, False, e, c) for e, c in zip(np.eye(3), c_W)]
-            point_targets.append((rows.index[term.keypoint], c_W, term.weight if is_cost else 1e3))
+            point_targets.append((rows.index[term.keypoint], c_W, term.weight if is_cost else 1e3,
+                                  not is_cost and term.tolerance_m == 0.0))
             if is_cost:
                 groups["cost"] += [(i, np.sqrt(term.weight), term_index) for i in ids]
             elif term.tolerance_m == 0.0:
@@ -177,7 +180,7 @@ def build_problem(spec: KpamSpec, frames: Mapping[str, np.ndarray] | None = None
     norm_rows = np.array([entry[0] for entry in groups["norm"]], dtype=int).reshape(-1, 3)
     order = np.concatenate([column("cost", 0), column("eq", 0), column("ineq", 0), norm_rows.ravel(), column("abs", 0)])
     normals = np.array(rows.normal).reshape(-1, 3)[order]
-    weights = np.array([w for _, _, w in point_targets])
+    weights = np.array([w for _, _, w, _ in point_targets])
     approach_offset = None
     if spec.approach is not None:
         R_WF = np.asarray(frames[spec.approach.frame], float)[:3, :3]
@@ -205,9 +208,10 @@ def build_problem(spec: KpamSpec, frames: Mapping[str, np.ndarray] | None = None
         norm_term=column("norm", 2),
         abs_bound=column("abs", 1, float),
         abs_term=column("abs", 2),
-        target_index=np.array([i for i, _, _ in point_targets], dtype=int),
-        target_W=np.array([c for _, c, _ in point_targets]).reshape(-1, 3),
+        target_index=np.array([i for i, _, _, _ in point_targets], dtype=int),
+        target_W=np.array([c for _, c, _, _ in point_targets]).reshape(-1, 3),
         target_weight=weights / weights.sum() if len(weights) else weights,
+        target_pinned=np.array([pinned for _, _, _, pinned in point_targets], dtype=bool),
         axis_targets=tuple(axis_targets),
         approach_offset_W=approach_offset,
     )
@@ -224,7 +228,8 @@ def keypoint_matrix(problem: KpamProblem, keypoints_W: Mapping[str, Any]) -> np.
     """The (M, 3) world positions of the problem's keypoints, in its order; checks every one."""
     try:
         P = np.array([keypoints_W[name] for name in problem.keypoints], dtype=float)
-        ok = P.shape == (len(problem.keypoints), 3) and bool(np.isfinite(P).all())
+        # a sum is finite when every entry is (else one entry is not, or the entries are near 1e308)
+        ok = P.shape == (len(problem.keypoints), 3) and (math.isfinite(P.sum()) or bool(np.isfinite(P).all()))
     except (KeyError, ValueError, TypeError):
         ok = False
     if ok:

@@ -10,16 +10,26 @@ zeta = (v, size w) so every coordinate is metres of keypoint motion: the costs b
     min_zeta  1/2 zeta^T H zeta + grad^T zeta
     s.t.      g + G zeta = 0,  h + C zeta <= 0,  |zeta|_inf <= Delta
 
-with proxsuite's dense solver: one QP object per problem, initialised at each solve's first
-iteration (so a result depends on its input only) and updated after, each QP warm-started at the
-zero step with the previous iteration's multipliers (its active set). Steps are
-accepted by the ratio of actual to predicted decrease of the l1 merit f + rho (|g|_1 + |h|_+)
-(after a second-order correction when a step drifts off curved constraints); the trust radius
-Delta adapts. Tolerance balls (point_to_point with tolerance_m > 0) add their curvature to H,
-weighted by their multipliers. It stops on step size, or on the KKT residual with a small step.
-A QP without a feasible point triggers a restoration phase (Gauss-Newton on the squared
-violation); if that cannot reach feasibility the spec is infeasible for these keypoints and the
-solution names the constraints that stay violated.
+with proxsuite's dense solver: one QP object per problem, its preconditioner recomputed at each
+solve's first QP (so a result depends on its input only) and updated after. Each QP is
+warm-started with a primal-dual guess: the KKT solution (one small linear solve, `_kkt_guess`)
+with the previous QP's active set held, corrected by up to three active-set changes; proxsuite
+accepts a right guess without iterating and iterates from a wrong one. The same guess is the
+stopping test: when it satisfies every KKT condition of the QP it is that QP's solution, so an
+iterate whose QP step is below `step_tol` (or below `kkt_step_tol` with a Lagrangian gradient
+below `kkt_tol`) stops without calling proxsuite; `iterations` counts the QPs proxsuite solved.
+
+Steps are accepted by the ratio of actual to predicted decrease of the l1 merit
+f + rho (|g|_1 + |h|_+) (after a second-order correction when a step drifts off curved
+constraints); the trust radius Delta adapts. Tolerance balls (point_to_point with
+tolerance_m > 0) add their curvature to H, weighted by their multipliers. A QP without a feasible
+point triggers a restoration phase (Gauss-Newton on the squared violation); if that cannot reach
+feasibility the spec is infeasible for these keypoints and the solution names the constraints
+that stay violated.
+
+Every row value and Jacobian entry is affine in the entries of T (`kpam_bt.kpam.problem`: f_k =
+n_k . (R x_k + delta_k t), d f_k / d w = (R (x_k - delta_k p_c)) x n_k with c = R p_c + t), so one
+matrix built per solve (`_Model.M`) turns T.ravel() into all of them in one product.
 
 Initial guess: see `initial_guesses`. A secondary preference is minimised afterwards, only along
 the directions the spec leaves free (`_prefer`).
@@ -27,18 +37,30 @@ the directions the spec leaves free (`_prefer`).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import proxsuite
+from scipy.linalg.lapack import dgesdd, dgesv, dpotrf
 
 from kpam_bt.kpam.preference import Preference, twist_about
 from kpam_bt.kpam.problem import KeypointsError, KpamProblem, build_problem, keypoint_matrix, minus_skew
 from kpam_bt.kpam.spec import KpamSpec
 
 _INF = 1e20
+_KKT_GUESS_TOL = 1e-11  # [normalised QP units]: slack and multiplier sign error a KKT guess may have
+_EYE4, _EYE6 = np.eye(4), np.eye(6)
+_BOX_ROWS = np.concatenate([np.eye(6), -np.eye(6)])  # zeta <= box, -zeta <= box
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """A^-1 b by LAPACK's dgesv (numpy.linalg.solve's checks cost several times the work at these
+    sizes); None when A is singular."""
+    _, _, x, info = dgesv(A, b)
+    return x if info == 0 else None
 
 
 @dataclass(frozen=True)
@@ -87,141 +109,239 @@ class KpamSolution:
         return self.status
 
 
-class _Blocks:
-    """Per-problem constants of the evaluation: row blocks as slices, and Jacobian parts that never change."""
+class _Compiled:
+    """Per-problem constants: row blocks, the output layout of `_Model.M` and the report's reductions.
+
+    The output of M @ T.ravel() is, in order: K rows of 7 (the row's Jacobian in zeta, then its
+    value f - b; cost rows scaled by sqrt(weight)), the twist centre c (3), then the linear
+    violation rows +g, -g, h (whose positive parts sum to |g|_1 + |h|_+).
+    """
 
     def __init__(self, problem: KpamProblem):
-        C, E, I, G = problem.n_cost, problem.n_eq, problem.n_ineq, problem.n_norm
-        self.cost = slice(0, C)
-        self.eq = slice(C, C + E)
-        self.ineq = slice(C + E, C + E + I)
-        self.norm = slice(C + E + I, C + E + I + 3 * G)
-        self.abs = slice(C + E + I + 3 * G, len(problem.delta))
+        C, Q, I, G = problem.n_cost, problem.n_eq, problem.n_ineq, problem.n_norm
+        K = len(problem.delta)
+        self.K, self.C, self.Q, self.I = K, C, Q, I
+        self.eq = slice(C, C + Q)
+        self.ineq = slice(C + Q, C + Q + I)
+        self.norm = slice(C + Q + I, C + Q + I + 3 * G)
+        self.abs = slice(C + Q + I + 3 * G, K)
         self.has_norm, self.has_abs = G > 0, problem.n_abs > 0
-        self.delta = problem.delta[:, None]
-        self.J_translation = self.delta * problem.normal_W
-        self.cost_scale = problem.cost_sqrt_weight[:, None]
+        self.nonlinear = self.has_norm or self.has_abs
+        row_scale = np.ones(K)
+        row_scale[:C] = problem.cost_sqrt_weight
+        self.delta = problem.delta
+        self.sN = row_scale[:, None] * problem.normal_W
+        self.sS = row_scale[:, None, None] * problem.minus_skew_normal_W
+        self.sN_delta = self.sN * problem.delta[:, None]
+        self.constant = np.zeros((K, 7))
+        self.constant[:, :3] = self.sN_delta
+        self.constant[:, 6] = -row_scale * problem.offset_W
         self.unit_rows = np.flatnonzero(problem.unit)
         self.has_units = len(self.unit_rows) > 0
-        self.N = problem.normal_W
+        self.cost_axis_rows = np.flatnonzero(problem.unit[:C])
+        self.cost_point_rows = np.flatnonzero(~problem.unit[:C])
         # The twist's centre: keypoints held by point equalities if any (rotating about them leaves
         # them in place to every order, so steps do not drift off those constraints), else all.
         held = problem.select[self.eq][problem.delta[self.eq] == 1.0]
         pivot = np.abs(held).sum(axis=0) if len(held) else np.ones(problem.select.shape[1])
-        self.pivot_weights = pivot / pivot.sum()
+        self.point_weights = np.stack([pivot / pivot.sum(), np.full(len(pivot), 1.0 / len(pivot))])  # centre, mean
+        self.center = slice(7 * K, 7 * K + 3)
+        self.center_rows, self.center_axes = 7 * K + np.arange(3), np.arange(3)
+        self.center_template = np.zeros((3, 4, 4))
+        self.center_template[[0, 1, 2], [0, 1, 2], 3] = 1.0  # c = R p_c + t
+        value_rows = 7 * np.arange(K) + 6
+        self.values = slice(6, 7 * K, 7)
+        self.cost_values = slice(6, 7 * C, 7)
+        self.violation_source = np.concatenate([value_rows[self.eq], value_rows[self.eq], value_rows[self.ineq]])
+        self.violation_sign = np.concatenate([np.ones(Q), -np.ones(Q), np.ones(I)])[:, None]
+        self.violation = slice(7 * K + 3, 7 * K + 3 + 2 * Q + I)
+        self.n_out = 7 * K + 3 + 2 * Q + I
+        n_terms = len(problem.terms)
+        self.cost_to_term = np.zeros((n_terms, C))
+        self.cost_to_term[problem.cost_term, np.arange(C)] = 1.0
+        # the terms of the rows max(g, 0), max(-g, 0), max(h, 0) (linear, norm, absolute)
+        h_terms = np.concatenate([problem.eq_term, problem.eq_term, problem.ineq_term, problem.norm_term,
+                                  problem.abs_term])
+        self.violation_mask = (h_terms[None, :] == np.arange(n_terms)[:, None]).astype(float)
+        self.is_cost_term = [i < len(problem.spec.costs) for i in range(n_terms)]
+        self.wheres = [term.where for term in problem.terms]
+
+
+class _Iterate:
+    """One T with its evaluation: `out` is M @ T.ravel() (see `_Compiled`), E its (K, 7) rows."""
+
+    __slots__ = ("T", "out", "E", "c", "cost", "violation", "nonlinear", "_constraints")
+
+    def __init__(self, T: np.ndarray, out: np.ndarray, K: int):
+        self.T, self.out = T, out
+        self.E = out[: 7 * K].reshape(K, 7)
+        self.c = out[7 * K: 7 * K + 3]
+        self._constraints = None
 
 
 class _Model:
     """Evaluates every row, residual and Jacobian of one problem for one set of keypoints."""
 
     def __init__(self, problem: KpamProblem, P: np.ndarray):
-        blocks = problem.workspace.get("blocks")
-        if blocks is None:
-            blocks = problem.workspace["blocks"] = _Blocks(problem)
-        self.__dict__.update(blocks.__dict__)
-        self.p = problem
-        self.P = P
+        b = problem.workspace.get("compiled")
+        if b is None:
+            b = problem.workspace["compiled"] = _Compiled(problem)
+        self.b, self.p, self.P = b, problem, P
         X = problem.select @ P
-        if self.has_units:
-            axes = X[self.unit_rows]
-            lengths = np.sqrt(np.einsum("ij,ij->i", axes, axes))
-            if lengths.min() < 1e-9:
+        if b.has_units:
+            axes = X[b.unit_rows]
+            squares = (axes * axes) @ np.ones(3)
+            if min(squares.tolist()) < 1e-18:
                 raise KeypointsError("keypoints: an axis of the spec joins two keypoints at the same position")
-            X[self.unit_rows] = axes / lengths[:, None]
+            X[b.unit_rows] = axes / np.sqrt(squares)[:, None]
         self.X = X
-        self.pivot_O = self.pivot_weights @ P
+        (pivot_O, mean), mean_square = b.point_weights @ P, float(np.vdot(P, P)) / len(P)
         # Jacobians are taken in the scaled twist zeta = xi / scale = (v, size w), size the keypoints'
         # RMS spread: every coordinate is metres of keypoint motion, which conditions the QP.
-        spread = P - P.sum(axis=0) / len(P)
-        self.size_m = max(float(np.sqrt(np.einsum("ij,ij->", spread, spread) / len(P))), 0.01)
-        self.scale = np.ones(6)
-        self.scale[3:] = 1.0 / self.size_m
-        self.minus_skew_N = problem.minus_skew_normal_W * (1.0 / self.size_m)  # rotation columns, scaled
+        self.size_m = max(math.sqrt(max(mean_square - float(mean @ mean), 0.0)), 0.01)
+        self.scale = np.array([1.0, 1.0, 1.0, 1.0 / self.size_m, 1.0 / self.size_m, 1.0 / self.size_m])
+        K = b.K
+        M = np.zeros((b.n_out, 4, 4))  # [output, a, j]: the coefficient of T[a, j]
+        rows = M[: 7 * K].reshape(K, 7, 4, 4)
+        self.Xt_hat = np.empty((K, 4))  # [(x - delta p_c) / size, delta]: for the second-order terms
+        self.Xt_hat[:, 3] = b.delta
+        np.multiply(X - b.delta[:, None] * pivot_O, 1.0 / self.size_m, out=self.Xt_hat[:, :3])
+        np.multiply(b.sS[:, :, :, None], self.Xt_hat[:, None, None, :3], out=rows[:, 3:6, :3, :3])
+        np.multiply(b.sN[:, :, None], X[:, None, :], out=rows[:, 6, :3, :3])
+        rows[:, 6, :3, 3] = b.sN_delta
+        rows[:, :, 3, 3] = b.constant
+        M[b.center] = b.center_template
+        M[b.center_rows, b.center_axes, :3] = pivot_O
+        M = M.reshape(b.n_out, 16)
+        np.multiply(b.violation_sign, M[b.violation_source], out=M[b.violation])
+        self.M = M
 
-    def twist(self, zeta: np.ndarray, e: dict) -> np.ndarray:
-        """e's transform moved by the scaled twist zeta about e's centre."""
-        return twist_about(zeta * self.scale, e["c"]) @ e["T"]
-
-    def evaluate(self, T: np.ndarray) -> dict:
-        p = self.p
-        R, t = T[:3, :3], T[:3, 3]
-        Y = self.X @ R.T + self.delta * t
-        f = np.einsum("ij,ij->i", Y, self.N)
-        c = R @ self.pivot_O + t
-        J = np.empty((len(Y), 6))
-        J[:, :3] = self.J_translation
-        J[:, 3:] = np.einsum("kij,kj->ki", self.minus_skew_N, Y - self.delta * c)  # (y - delta c) x n / size
-        value = f - p.offset_W
-        r = p.cost_sqrt_weight * value[self.cost]
-        g, Jg = value[self.eq], J[self.eq]
-        h, Jh = value[self.ineq], J[self.ineq]
-        if self.has_norm or self.has_abs:
-            h_parts, Jh_parts = [h], [Jh]
-            if self.has_norm:
-                d = value[self.norm].reshape(-1, 3)
-                length = np.linalg.norm(d, axis=1)
-                h_parts.append(length - p.norm_tol)
-                unit_d = d / np.maximum(length, 1e-12)[:, None]
-                Jh_parts.append(np.einsum("gi,gij->gj", unit_d, J[self.norm].reshape(-1, 3, 6)))
-            if self.has_abs:
-                sign = np.where(f[self.abs] >= 0.0, 1.0, -1.0)
-                h_parts.append(p.abs_bound - sign * f[self.abs])
-                Jh_parts.append(-sign[:, None] * J[self.abs])
-            h, Jh = np.concatenate(h_parts), np.vstack(Jh_parts)
-        violation = float(np.abs(g).sum() + np.maximum(h, 0.0).sum())
-        e = dict(T=T, c=c, Y=Y, r=r, Jr=self.cost_scale * J[self.cost], g=g, Jg=Jg, h=h, Jh=Jh,
-                 cost=float(r @ r), violation=violation)
-        if self.has_norm:
-            # Curvature of ||d|| through d's linearisation, for the Lagrangian's Hessian.
-            J_d = J[self.norm].reshape(-1, 3, 6)
-            projector = np.eye(3) - unit_d[:, :, None] * unit_d[:, None, :]
-            curvature = np.einsum("gia,gij,gjb->gab", J_d, projector, J_d)
-            e["norm_curvature"] = curvature / np.maximum(length, 1e-12)[:, None, None]
+    def evaluate(self, T: np.ndarray) -> _Iterate:
+        b = self.b
+        e = _Iterate(T, self.M @ T.ravel(), b.K)
+        r = e.out[b.cost_values]
+        e.cost = float(r @ r)
+        e.violation = sum(v for v in e.out[b.violation].tolist() if v > 0.0)
+        if b.nonlinear:
+            e.nonlinear = self._nonlinear(e.E)
+            e.violation += sum(v for v in e.nonlinear[0].tolist() if v > 0.0)
         return e
+
+    def curvature(self, e: _Iterate, weights: np.ndarray) -> np.ndarray:
+        """sum_k weights_k * (Hessian of row k's value in zeta along the twist), 6 x 6.
+
+        To second order the twist moves u = y - delta c to u + w x u + 1/2 w x (w x u) and adds
+        delta (v + 1/2 w x v), so n . (...) has the Hessian 1/2 (n u^T + u n^T) - (n . u) I in w
+        and 1/2 delta [n]x between v and w (u = R (x - delta p_c)).
+        """
+        W = (self.b.sN * weights[:, None]).T @ self.Xt_hat  # [sum w n (x - delta p)^T / size, sum w delta n]
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = (W[:, :3] @ e.T[:3, :3].T).tolist()  # sum w n u^T / size
+        k, q = 0.5 / self.size_m, 1.0 / self.size_m
+        m0, m1, m2 = (k * W[:, 3]).tolist()  # 1/2 [m]x / size between v and w
+        trace = a00 + a11 + a22
+        s01, s02, s12 = 0.5 * (a01 + a10), 0.5 * (a02 + a20), 0.5 * (a12 + a21)
+        return np.array([
+            [0.0, 0.0, 0.0, 0.0, -m2, m1],
+            [0.0, 0.0, 0.0, m2, 0.0, -m0],
+            [0.0, 0.0, 0.0, -m1, m0, 0.0],
+            [0.0, m2, -m1, q * (a00 - trace), q * s01, q * s02],
+            [-m2, 0.0, m0, q * s01, q * (a11 - trace), q * s12],
+            [m1, -m0, 0.0, q * s02, q * s12, q * (a22 - trace)],
+        ])
+
+    def _nonlinear(self, E: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+        """The norm and absolute-value inequalities h <= 0, their Jacobian, the norms' curvature
+        through their rows' linearisation, and d h / d (row value) for each of their rows."""
+        b, p = self.b, self.p
+        h_parts, J_parts, coefficients, curvature = [], [], [], None
+        if b.has_norm:
+            d = E[b.norm, 6].reshape(-1, 3)
+            J_d = E[b.norm, :6].reshape(-1, 3, 6)
+            length = np.linalg.norm(d, axis=1)
+            h_parts.append(length - p.norm_tol)
+            unit_d = d / np.maximum(length, 1e-12)[:, None]
+            J_parts.append(np.einsum("gi,gij->gj", unit_d, J_d))
+            coefficients.append(unit_d.ravel())
+            # Curvature of ||d|| through d's linearisation, for the Lagrangian's Hessian.
+            projector = np.eye(3) - unit_d[:, :, None] * unit_d[:, None, :]
+            curvature = np.einsum("gia,gij,gjb->gab", J_d, projector, J_d) / np.maximum(length, 1e-12)[:, None, None]
+        if b.has_abs:
+            f = E[b.abs, 6]
+            sign = np.where(f >= 0.0, 1.0, -1.0)
+            h_parts.append(p.abs_bound - sign * f)
+            J_parts.append(-sign[:, None] * E[b.abs, :6])
+            coefficients.append(-sign)
+        return np.concatenate(h_parts), np.vstack(J_parts), curvature, np.concatenate(coefficients)
+
+    def constraints(self, e: _Iterate) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(Jg, g, Jh, h) at e: the equalities and all inequalities (linear, then norm and absolute)."""
+        if e._constraints is None:
+            b, E = self.b, e.E
+            Jh, h = E[b.ineq, :6], E[b.ineq, 6]
+            if b.nonlinear:
+                Jh, h = np.vstack([Jh, e.nonlinear[1]]), np.concatenate([h, e.nonlinear[0]])
+            e._constraints = (E[b.eq, :6], E[b.eq, 6], Jh, h)
+        return e._constraints
+
+    def residuals(self, e: _Iterate) -> tuple[np.ndarray, np.ndarray]:
+        """The cost residuals r (sqrt(w) (f - b)) and their Jacobian in zeta."""
+        return e.E[: self.b.C, 6], e.E[: self.b.C, :6]
+
+    def twist(self, zeta: np.ndarray, e: _Iterate) -> np.ndarray:
+        """e's transform moved by the scaled twist zeta about e's centre."""
+        return twist_about(zeta * self.scale, e.c) @ e.T
 
     def merits(self, Ts: np.ndarray, rho: float) -> np.ndarray:
         """The merit cost + rho * violation of each of the (n, 4, 4) transforms `Ts`, in one pass."""
-        p = self.p
-        Y = np.einsum("kj,nij->nki", self.X, Ts[:, :3, :3]) + self.delta * Ts[:, None, :3, 3]
-        f = np.einsum("nki,ki->nk", Y, self.N)
-        value = f - p.offset_W
-        cost = ((p.cost_sqrt_weight * value[:, self.cost]) ** 2).sum(axis=1)
-        violation = np.abs(value[:, self.eq]).sum(axis=1) + np.maximum(value[:, self.ineq], 0.0).sum(axis=1)
-        if self.has_norm:
-            length = np.linalg.norm(value[:, self.norm].reshape(len(Ts), -1, 3), axis=2)
-            violation += np.maximum(length - p.norm_tol, 0.0).sum(axis=1)
-        if self.has_abs:
-            violation += np.maximum(p.abs_bound - np.abs(f[:, self.abs]), 0.0).sum(axis=1)
+        return self.merit_rows(Ts.reshape(len(Ts), 16) @ self.M.T, rho)
+
+    def merit_rows(self, out: np.ndarray, rho: float) -> np.ndarray:
+        """The merits of outputs `out` (n, outputs) of M."""
+        b = self.b
+        cost = (out[:, b.cost_values] ** 2).sum(axis=1)
+        violation = np.maximum(out[:, b.violation], 0.0).sum(axis=1)
+        if b.nonlinear:
+            violation += np.array([np.maximum(self._nonlinear(o[: 7 * b.K].reshape(b.K, 7))[0], 0.0).sum()
+                                   for o in out])
         return cost + rho * violation
 
-    def kept(self, e: dict) -> tuple[np.ndarray, np.ndarray]:
+    def kept(self, e: _Iterate) -> tuple[np.ndarray, np.ndarray]:
         """What a secondary preference must not change, and its Jacobian: every cost row (an
         axis cost as its vector R a, whose zero set is the cost's but which, unlike the cost, is
         first-order in the rotation), every equality and every active inequality."""
-        axis = self.p.unit[self.cost]
-        u = e["Y"][self.cost][axis]
+        b = self.b
+        r, Jr = self.residuals(e)
+        Jg, g, Jh, h = self.constraints(e)
+        u = self.X[b.cost_axis_rows] @ e.T[:3, :3].T
         J_axis = np.zeros((len(u), 3, 6))
         J_axis[:, :, 3:] = minus_skew(u) / self.size_m  # d(R a)/dw = w x u = -[u]x w
-        active = e["h"] > -1e-9
-        values = np.concatenate([e["r"][~axis], u.ravel(), e["g"], e["h"][active]])
-        jacobian = np.vstack([e["Jr"][~axis], J_axis.reshape(-1, 6), e["Jg"], e["Jh"][active]])
+        active = h > -1e-9
+        values = np.concatenate([r[b.cost_point_rows], u.ravel(), g, h[active]])
+        jacobian = np.vstack([Jr[b.cost_point_rows], J_axis.reshape(-1, 6), Jg, Jh[active]])
         return values, jacobian
 
 
-def _kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-    """The T minimising sum w ||T s_i - t_i||^2 (Kabsch), how well the rotation is determined
-    (second over first singular value of the weighted cross-covariance, 0 when the points are
-    collinear) and the targets' principal direction (the axis a poorly determined fit rolls about).
+def _kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray,
+            pinned: int | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    """The T minimising sum w ||T s_i - t_i||^2 (Kabsch), or with T s_pinned = t_pinned held exactly;
+    how well the rotation is determined (second over first singular value of the weighted
+    cross-covariance, 0 when the points are collinear) and the targets' principal direction (the
+    axis a poorly determined fit rolls about).
     """
-    s0, t0 = weights @ source, weights @ target  # weights sum to 1
-    U, sigma, Vt = np.linalg.svd(((target - t0) * weights[:, None]).T @ (source - s0))
+    if pinned is None:
+        s0, t0 = weights @ source, weights @ target  # weights sum to 1
+    else:
+        s0, t0 = source[pinned], target[pinned]
+    U, sigma, Vt, _ = dgesdd(((target - t0) * weights[:, None]).T @ (source - s0))
     R = U @ Vt
-    if np.dot(np.cross(R[:, 0], R[:, 1]), R[:, 2]) < 0.0:  # a reflection: flip the weakest direction
-        U[:, 2] = -U[:, 2]
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    if r00 * (r11 * r22 - r12 * r21) - r01 * (r10 * r22 - r12 * r20) + r02 * (r10 * r21 - r11 * r20) < 0.0:
+        U[:, 2] = -U[:, 2]  # a reflection: flip the weakest direction
         R = U @ Vt
-    T = np.eye(4)
+    T = _EYE4.copy()
     T[:3, :3], T[:3, 3] = R, t0 - R @ s0
-    return T, float(sigma[1] / max(sigma[0], 1e-300)), U[:, 0]
+    sigma_0, sigma_1, _ = sigma.tolist()
+    return T, sigma_1 / max(sigma_0, 1e-300), U[:, 0]
 
 
 def _rotations_about(axis: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
@@ -231,57 +351,127 @@ def _rotations_about(axis: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation taking unit vector a to unit vector b."""
+    """The smallest rotation taking unit vector a to unit vector b: I + [v]x + [v]x^2 / (1 + a.b),
+    v = a x b, written out ([v]x^2 = v v^T - |v|^2 I)."""
     (a0, a1, a2), (b0, b1, b2) = a.tolist(), b.tolist()
     v0, v1, v2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
     cos = a0 * b0 + a1 * b1 + a2 * b2
     if cos < -1.0 + 1e-12:
         axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a0) < 0.9 else [0.0, 1.0, 0.0])
         return _rotations_about(axis / np.linalg.norm(axis), np.array([np.pi]))[0]
-    K = np.array([[0.0, -v2, v1], [v2, 0.0, -v0], [-v1, v0, 0.0]])
-    return np.eye(3) + K + K @ K / (1.0 + cos)
+    k = 1.0 / (1.0 + cos)
+    return np.array([[1.0 - k * (v1 * v1 + v2 * v2), k * v0 * v1 - v2, k * v0 * v2 + v1],
+                     [k * v0 * v1 + v2, 1.0 - k * (v0 * v0 + v2 * v2), k * v1 * v2 - v0],
+                     [k * v0 * v2 - v1, k * v1 * v2 + v0, 1.0 - k * (v0 * v0 + v1 * v1)]])
 
 
 _HALF_TURNS = (np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0]))
-_ROLL_ANGLES = np.arange(1, 8) * np.pi / 4
+_ROLL_STEP_RAD = np.pi / 36
+_ROLL_ANGLES = np.arange(72) * _ROLL_STEP_RAD  # 0 (the fit itself) and every 5 degrees round
 _WELL_DETERMINED = 0.05  # singular value ratio above which a rigid fit fixes the rotation
+
+
+def _roll_generators(line: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """G1, G2 (2, 4, 4) with Roll(theta) = I + sin(theta) G1 + (1 - cos(theta)) G2 for the rotation
+    about the line through `center` along unit `line` (Rodrigues: G1 = [[K, -K c], [0, 0]], G2 = G1^2)."""
+    (a0, a1, a2), (c0, c1, c2) = line.tolist(), center.tolist()
+    G1 = np.array([[0.0, -a2, a1, a2 * c1 - a1 * c2], [a2, 0.0, -a0, a0 * c2 - a2 * c0],
+                   [-a1, a0, 0.0, a1 * c0 - a0 * c1], [0.0, 0.0, 0.0, 0.0]])
+    return np.stack([G1, G1 @ G1])
+
+
+def _rolled(T: np.ndarray, line: np.ndarray, center: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
+    """T rolled by each angle about the line through `center` along unit `line` (n, 4, 4)."""
+    G = _roll_generators(line, center)
+    return T + np.sin(angles_rad)[:, None, None] * (G[0] @ T) + (1.0 - np.cos(angles_rad))[:, None, None] * (G[1] @ T)
+
+
+def _candidates(problem: KpamProblem, P: np.ndarray) -> tuple[np.ndarray, tuple | None]:
+    """`initial_guesses` but for the rolls of a poorly determined fit, which are left to the caller:
+    then the fit alone and (fit, line, centre), else None."""
+    index, goals, weights = problem.target_index, problem.target_W, problem.target_weight
+    if len(set(index.tolist())) >= 3:
+        pinned = np.flatnonzero(problem.target_pinned)
+        pin = int(pinned[0]) if len(pinned) else None
+        T, determined, line = _kabsch(P[index], goals, weights, pin)
+        if determined >= _WELL_DETERMINED:
+            return T[None], None
+        return T[None], (T, line, weights @ goals if pin is None else goals[pin])
+    rotations = [_rotation_between((P[end] - P[start]) / np.linalg.norm(P[end] - P[start]), t_W)
+                 for start, end, t_W in problem.axis_targets]
+    rotations = np.array(rotations or _HALF_TURNS)
+    source, goal = (weights @ P[index], weights @ goals) if len(index) else (P.mean(axis=0), P.mean(axis=0))
+    guesses = np.zeros((len(rotations), 4, 4))
+    guesses[:, :3, :3] = rotations
+    guesses[:, :3, 3] = goal - rotations @ source
+    guesses[:, 3, 3] = 1.0
+    return guesses, None
 
 
 def initial_guesses(problem: KpamProblem, P: np.ndarray) -> np.ndarray:
     """Candidate starts (n, 4, 4), of which the solver takes the one with the lowest merit.
 
-    With three or more point targets: their rigid (Kabsch) fit, and when the points are nearly
-    collinear (the fit leaves the roll about their line to noise) that fit rolled by multiples
-    of 45 degrees about the line. Otherwise: the rotations aligning each target axis, or the
-    identity and the three half turns, translated to fit the point targets (or keeping the
-    keypoints' centroid in place).
+    With three or more point targets: their rigid (Kabsch) fit, holding the first exact point
+    equality's keypoint on its target when there is one (for costs on points around one held
+    point, such as the mug's handle on the peg, this fit is the optimum); when the points are
+    nearly collinear (the fit leaves the roll about their line to the other terms) that fit
+    rolled about the line by every multiple of 5 degrees. Otherwise: the rotations aligning each
+    target axis, or the identity and the three half turns, translated to fit the point targets
+    (or keeping the keypoints' centroid in place).
     """
-    index, goals, weights = problem.target_index, problem.target_W, problem.target_weight
-    if len(set(index.tolist())) >= 3:
-        T, determined, line = _kabsch(P[index], goals, weights)
-        if determined >= _WELL_DETERMINED:
-            return T[None]
-        center = weights @ goals
-        rolls = np.tile(np.eye(4), (len(_ROLL_ANGLES) + 1, 1, 1))
-        rolls[1:, :3, :3] = _rotations_about(line, _ROLL_ANGLES)
-        rolls[1:, :3, 3] = center - rolls[1:, :3, :3] @ center
-        return rolls @ T
-    rotations = [_rotation_between((P[end] - P[start]) / np.linalg.norm(P[end] - P[start]), t_W)
-                 for start, end, t_W in problem.axis_targets]
-    rotations = np.array(rotations or _HALF_TURNS)
-    source, goal = (weights @ P[index], weights @ goals) if len(index) else (P.mean(axis=0), P.mean(axis=0))
-    guesses = np.tile(np.eye(4), (len(rotations), 1, 1))
-    guesses[:, :3, :3] = rotations
-    guesses[:, :3, 3] = goal - rotations @ source
-    return guesses
+    guesses, roll = _candidates(problem, P)
+    return guesses if roll is None else _rolled(*roll, _ROLL_ANGLES)
+
+
+_ROLL_BASIS = np.stack([np.ones_like(_ROLL_ANGLES), np.sin(_ROLL_ANGLES), 1.0 - np.cos(_ROLL_ANGLES)])
+
+
+def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
+    """The candidate start with the lowest merit.
+
+    Between rolls of a fit, every row value is a + b sin(theta) + c (1 - cos(theta)) in the roll
+    angle, so three evaluations give all 72 merits; the best roll is then refined to the vertex of
+    the parabola through its merit and its neighbours' when that is lower still.
+    """
+    guesses, roll = _candidates(problem, model.P)
+    if roll is None:
+        return guesses[0] if len(guesses) == 1 else guesses[int(np.argmin(model.merits(guesses, 1.0)))]
+    T, line, center = roll
+    G = _roll_generators(line, center)
+    V = np.stack([T, G[0] @ T, G[1] @ T]).reshape(3, 16)  # T's coefficients of 1, sin, 1 - cos
+    coefficients = V @ model.M.T  # (3, outputs)
+    if model.b.nonlinear:
+        merits = model.merit_rows(_ROLL_BASIS.T @ coefficients, 1.0)
+    else:  # the cost, a quadratic form in the basis, and the violation rows
+        cost_rows = coefficients[:, model.b.cost_values]
+        merits = ((_ROLL_BASIS.T @ (cost_rows @ cost_rows.T)) * _ROLL_BASIS.T).sum(axis=1) + np.maximum(
+            _ROLL_BASIS.T @ coefficients[:, model.b.violation], 0.0).sum(axis=1)
+    merit_list = merits.tolist()
+    at = min(merit_list)
+    best = merit_list.index(at)
+    before, after = merit_list[best - 1], merit_list[(best + 1) % len(merit_list)]
+    curvature = before - 2.0 * at + after
+    basis = _ROLL_BASIS[:, best]
+    if curvature > 0.0:
+        angle = (best + 0.5 * (before - after) / curvature) * _ROLL_STEP_RAD
+        refined = np.array([1.0, math.sin(angle), 1.0 - math.cos(angle)])
+        if model.merit_rows((refined @ coefficients)[None], 1.0)[0] < at:
+            basis = refined
+    return (basis @ V).reshape(4, 4)
+
+
+def initial_guess(problem: KpamProblem, keypoints_W: Mapping[str, Sequence[float] | np.ndarray]) -> np.ndarray:
+    """The start the solver uses: the candidate of `initial_guesses` with the lowest merit (4x4)."""
+    return _best_guess(problem, _Model(problem, keypoint_matrix(problem, keypoints_W)))
 
 
 class _QP:
     """One proxsuite dense QP in the six (scaled) twist coordinates, initialised once and then updated.
 
     The trust region is six rows of the inequality block (-box <= zeta <= box) after the
-    linearised inequalities. Each solve is warm-started at the zero step with the previous
-    solve's multipliers (its active set); the previous step is no guess for a new linearisation.
+    linearised inequalities. `fresh` asks the next solve to recompute the preconditioner from its
+    own data (which makes it independent of earlier problems: proxsuite then returns the same
+    result as a newly initialised QP).
     """
 
     def __init__(self, n_eq: int, n_in: int, settings: SolverSettings):
@@ -300,15 +490,16 @@ class _QP:
         self.C = np.vstack([np.zeros((n_in, 6)), np.eye(6)])
         self.lower = np.full(n_in + 6, -_INF)
         self.upper = np.zeros(n_in + 6)
-        self.zero = np.zeros(6)
-        self.y = np.zeros(n_eq)
-        self.z = np.zeros(n_in + 6)
+        self.zeros = (np.zeros(6), np.zeros(n_eq), np.zeros(n_in + 6))
         self.initialised = False
+        self.fresh = True
 
-    def solve(self, H, grad, G, g, C, h, box) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """The step, equality and inequality multipliers; None when the linearised constraints conflict.
+    def solve(self, H, grad, G, g, C, h, box,
+              guess: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The step, equality and inequality multipliers (trust-region rows last); None when the
+        linearised constraints conflict. Starts from `guess` (x, y, z) when given, else from zero.
 
-        A failed warm-started solve is retried once from scratch (fresh preconditioner, no guess).
+        A failed solve is retried once from scratch (fresh preconditioner, no guess).
         """
         n_in = self.n_in
         self.C[:n_in] = C
@@ -318,15 +509,14 @@ class _QP:
         for cold in (not self.initialised, True):
             if cold:
                 self.qp.init(H, grad, A, b, self.C, self.lower, self.upper)
-                self.initialised = True
-                self.y[:], self.z[:] = 0.0, 0.0
+                self.initialised, guess = True, None
             else:
-                self.qp.update(H, grad, A, b, self.C, self.lower, self.upper, update_preconditioner=False)
-            self.qp.solve(self.zero, self.y, self.z)
+                self.qp.update(H, grad, A, b, self.C, self.lower, self.upper, update_preconditioner=self.fresh)
+            self.fresh = False
+            self.qp.solve(*(guess or self.zeros))
             results = self.qp.results
             if results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
-                self.y, self.z = results.y.copy(), results.z.copy()
-                return results.x, results.y, results.z[:n_in]
+                return results.x.copy(), results.y.copy(), results.z.copy()
             if cold:
                 return None
         return None
@@ -339,24 +529,80 @@ def _workspace_qp(problem: KpamProblem, settings: SolverSettings) -> _QP:
     return problem.workspace[key]
 
 
-def _merit(e: dict, rho: float) -> float:
-    return e["cost"] + rho * e["violation"]
+def _kkt_guess(H: np.ndarray, grad: np.ndarray, Jg: np.ndarray, g: np.ndarray, Jh: np.ndarray, h: np.ndarray,
+               box: np.ndarray, working: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The QP's solution (x, y, z in proxsuite's convention) if found by at most three active-set
+    changes from `working`, else None.
+
+    Inequality rows are Jh (n_in), then +I and -I (the trust region, z's last six entries taking
+    the difference of their multipliers). Each candidate solves the KKT system with the working
+    rows held as equalities; a negative multiplier leaves the set, else the most violated row
+    joins it, until the candidate meets every condition.
+    """
+    n_eq, n_in = len(g), len(h)
+    box_list = box.tolist()
+    working = list(working)
+    for _ in range(4):
+        if working:
+            A = np.concatenate([Jg, np.concatenate([Jh, _BOX_ROWS])[working]])
+            bounds = (-h).tolist() + box_list + box_list
+            rhs = np.concatenate([-grad, -g, [bounds[i] for i in working]])
+        else:
+            A, rhs = Jg, -np.concatenate([grad, g])
+        if len(A):
+            m = len(A)
+            kkt = np.zeros((6 + m, 6 + m))
+            kkt[:6, :6], kkt[:6, 6:], kkt[6:, :6] = H, A.T, A
+            solution = _solve(kkt, rhs)
+        else:
+            solution = _solve(H, rhs)
+        if solution is None:
+            return None
+        x = solution[:6]
+        held = solution[6 + n_eq:].tolist()
+        if held and min(held) < -_KKT_GUESS_TOL:
+            del working[held.index(min(held))]
+            continue
+        x_list = x.tolist()
+        slack = ((Jh @ x + h).tolist() if n_in else []) + [xi - bi for xi, bi in zip(x_list, box_list)] + [
+            -xi - bi for xi, bi in zip(x_list, box_list)]
+        worst = max(slack)
+        if worst > _KKT_GUESS_TOL:
+            working.append(slack.index(worst))
+            continue
+        z = [0.0] * (n_in + 6)
+        for row, multiplier in zip(working, held):
+            if row < n_in + 6:
+                z[row] += multiplier
+            else:
+                z[row - 6] -= multiplier
+        return x, solution[6: 6 + n_eq], np.array(z)
+    return None
 
 
-def _restore(model: _Model, e: dict, settings: SolverSettings) -> dict:
+def _working_set(z: np.ndarray, n_in: int) -> list[int]:
+    """The rows of `_kkt_guess`'s inequality block that a QP's multipliers z hold active."""
+    values = z.tolist()
+    return ([i for i in range(n_in) if values[i] > 0.0] + [n_in + i for i in range(6) if values[n_in + i] > 0.0]
+            + [n_in + 6 + i for i in range(6) if values[n_in + i] < 0.0])
+
+
+def _restore(model: _Model, e: _Iterate, settings: SolverSettings) -> _Iterate:
     """Gauss-Newton with damping on ||g||^2 + ||max(h, 0)||^2, from the current iterate."""
     damping = 1e-6
     for _ in range(40):
-        active = e["h"] > 0.0
-        residual = np.concatenate([e["g"], e["h"][active]])
+        Jg, g, Jh, h = model.constraints(e)
+        active = h > 0.0
+        residual = np.concatenate([g, h[active]])
         if residual.size == 0 or np.abs(residual).max() <= settings.feasibility_tol:
             break
-        J = np.vstack([e["Jg"], e["Jh"][active]])
+        J = np.vstack([Jg, Jh[active]])
         step = -np.linalg.solve(J.T @ J + damping * np.eye(6), J.T @ residual)
         limit = settings.restoration_rotation_rad * model.size_m
         step[3:] *= min(1.0, limit / max(np.abs(step[3:]).max(), 1e-300))
         trial = model.evaluate(model.twist(step, e))
-        trial_residual = np.concatenate([trial["g"], np.maximum(trial["h"], 0.0)])
+        _, trial_g, _, trial_h = model.constraints(trial)
+        trial_residual = np.concatenate([trial_g, np.maximum(trial_h, 0.0)])
         if trial_residual @ trial_residual < residual @ residual:
             e, damping = trial, max(damping / 3.0, 1e-9)
         else:
@@ -366,40 +612,36 @@ def _restore(model: _Model, e: dict, settings: SolverSettings) -> dict:
     return e
 
 
-def _second_order_correction(model: _Model, e: dict) -> dict:
+def _second_order_correction(model: _Model, e: _Iterate) -> _Iterate:
     """e moved by the least-norm twist that zeroes its violated constraints to first order."""
-    active = e["h"] > 0.0
-    residual = np.concatenate([e["g"], e["h"][active]])
-    J = np.vstack([e["Jg"], e["Jh"][active]])
+    Jg, g, Jh, h = model.constraints(e)
+    active = h > 0.0
+    residual = np.concatenate([g, h[active]])
+    J = np.vstack([Jg, Jh[active]])
     correction = -np.linalg.lstsq(J, residual, rcond=1e-10)[0]
     return model.evaluate(model.twist(correction, e))
 
 
-def _violations(problem: KpamProblem, e: dict) -> np.ndarray:
-    """Each term's largest violation (zero for costs)."""
-    per_term = np.zeros(len(problem.terms))
-    h_terms = np.concatenate([problem.ineq_term, problem.norm_term, problem.abs_term])
-    np.maximum.at(per_term, problem.eq_term, np.abs(e["g"]))
-    np.maximum.at(per_term, h_terms, np.maximum(e["h"], 0.0))
-    return per_term
-
-
-def _finish(problem: KpamProblem, e: dict, status: str, iterations: int, start_s: float,
+def _finish(model: _Model, e: _Iterate, status: str, iterations: int, start_s: float,
             settings: SolverSettings) -> KpamSolution:
-    violations = _violations(problem, e)
-    costs = np.bincount(problem.cost_term, weights=e["r"] ** 2, minlength=len(problem.terms))
-    n_costs = len(problem.spec.costs)
-    residuals = {term.where: float(costs[i] if i < n_costs else violations[i])
-                 for i, term in enumerate(problem.terms)}
-    max_violation = float(violations.max()) if len(violations) else 0.0
+    b = model.b
+    per_row = np.maximum(e.out[b.violation], 0.0)  # max(g, 0), max(-g, 0), max(h, 0) per row
+    if b.nonlinear:
+        per_row = np.concatenate([per_row, np.maximum(e.nonlinear[0], 0.0)])
+    r = e.out[b.cost_values]
+    # Each term's cost, or its largest violation (the masks of cost terms are zero).
+    values = (b.cost_to_term @ (r * r) + (b.violation_mask * per_row).max(axis=1, initial=0.0)).tolist()
+    violations = [v for v, is_cost in zip(values, b.is_cost_term) if not is_cost]
+    max_violation = max(violations, default=0.0)
     conflicting: tuple[str, ...] = ()
     if max_violation > settings.violation_tol:
         status = "infeasible"
-        conflicting = tuple(problem.terms[i].describe() for i in np.flatnonzero(violations > settings.violation_tol))
+        conflicting = tuple(term.describe() for term, v, is_cost in zip(model.p.terms, values, b.is_cost_term)
+                            if not is_cost and v > settings.violation_tol)
     return KpamSolution(
-        T_action=e["T"].copy(),
-        cost=e["cost"],
-        residuals=residuals,
+        T_action=e.T.copy(),
+        cost=e.cost,
+        residuals=dict(zip(b.wheres, values)),
         max_violation=max_violation,
         iterations=iterations,
         status=status,
@@ -408,87 +650,119 @@ def _finish(problem: KpamProblem, e: dict, status: str, iterations: int, start_s
     )
 
 
-def _sqp(model: _Model, e: dict, qp: _QP, settings: SolverSettings) -> tuple[dict, str, int]:
-    """The trust-region SQP from iterate `e`: the final iterate, its status and the iterations used.
+def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings) -> tuple[_Iterate, str, int]:
+    """The trust-region SQP from iterate `e`: the final iterate, its status and the QPs solved.
 
     Everything is in the scaled twist zeta (see `_Model`); the QP's objective is also normalised
     so that its absolute tolerances mean the same near convergence (tiny gradients) as far from
     it, and its multipliers are scaled back.
     """
-    qp.initialised = False  # a fresh preconditioner and zero multipliers: a solve depends on its input only
-    if e["cost"] <= 1e-24 and e["violation"] <= settings.feasibility_tol:
+    if e.cost <= 1e-24 and e.violation <= settings.feasibility_tol:
         return e, "optimal", 0  # a sum of squares at zero (to rounding), feasible: nothing is better
+    qp.fresh = True  # a preconditioner from this solve's data: a result depends on its input only
+    b = model.b
     rho, radius, restored = 1.0, settings.trust_radius_m, False
     box = np.empty(6)
     rotation_cap = settings.max_rotation_rad * model.size_m
-    damping = settings.damping * np.eye(6)
-    norm_multipliers = np.zeros(model.p.n_norm)
-    norm_rows = slice(model.p.n_ineq, model.p.n_ineq + model.p.n_norm)
+    damping = settings.damping * _EYE6
     scale = model.scale
-    for iteration in range(1, settings.max_iterations + 1):
-        Jr = e["Jr"]
-        H = 2.0 * (Jr.T @ Jr) + damping
-        if model.has_norm:  # the norm constraints' curvature, weighted by their last multipliers
-            H += np.einsum("g,gab->ab", norm_multipliers, e["norm_curvature"])
-        grad = 2.0 * (Jr.T @ e["r"])
+    n_in = model.p.n_in
+    working: list[int] = []
+    y, z = np.zeros(b.Q), np.zeros(n_in)  # the last QP's multipliers
+    row_weights = np.zeros(b.K)
+    iteration = 0
+    while True:
+        Jg, g, Jh, h = model.constraints(e)
+        Jr_r = e.E[: b.C]
+        normal = Jr_r.T @ Jr_r  # [Jr r]^T [Jr r]: J^T J, J^T r (and r^T r)
+        H = 2.0 * normal[:6, :6] + damping
+        if b.has_norm:  # the norm constraints' curvature, weighted by their last multipliers
+            H += np.einsum("g,gab->ab", np.maximum(z[b.I: b.I + model.p.n_norm], 0.0), e.nonlinear[2])
+        if True:
+            # The Lagrangian's second-order terms: each cost residual's times 2 r, each
+            # constraint's times its last multiplier; kept when the sum stays positive definite.
+            row_weights[: b.C] = 2.0 * Jr_r[:, 6]
+            row_weights[b.eq], row_weights[b.ineq] = y, z[: b.I]
+            if b.nonlinear:
+                row_weights[b.norm.start:] = e.nonlinear[3] * np.concatenate(
+                    [np.repeat(z[b.I: b.I + model.p.n_norm], 3), z[b.I + model.p.n_norm:]])
+            H_newton = H + model.curvature(e, row_weights)
+            if dpotrf(H_newton)[1] == 0:
+                H = H_newton
+        grad = 2.0 * normal[:6, 6]
         box[:3], box[3:] = radius, min(radius, rotation_cap)
-        normaliser = 1.0 / float(H.max())  # the largest |entry| of a positive semi-definite matrix
-        result = qp.solve(normaliser * H, normaliser * grad, e["Jg"], e["g"], e["Jh"], e["h"], box)
+        feasible = e.violation <= settings.feasibility_tol
+        normaliser = 1.0 / max(H.ravel()[::7].tolist())  # the largest |entry| of a positive definite matrix
+        H_n, grad_n = normaliser * H, normaliser * grad
+        guess = _kkt_guess(H_n, grad_n, Jg, g, Jh, h, box, working)
+        if guess is not None and feasible and _converged(guess, normaliser, grad, Jg, Jh, scale, settings):
+            return e, "optimal", iteration
+        if iteration == settings.max_iterations:
+            return e, "max_iterations", iteration
+        iteration += 1
+        result = qp.solve(H_n, grad_n, Jg, g, Jh, h, box, guess)
         if result is None:
-            if restored or e["violation"] <= settings.feasibility_tol:
+            if restored or feasible:
                 return e, "max_iterations", iteration
             e, restored = _restore(model, e, settings), True
             continue
-        zeta, y, z = result
-        y, z = y / normaliser, z / normaliser
-        if model.has_norm:
-            norm_multipliers = np.maximum(z[norm_rows], 0.0)
-        feasible = e["violation"] <= settings.feasibility_tol
-        step = float(np.abs(zeta * scale).max())
-        if feasible and (step <= settings.step_tol or (
-                step <= settings.kkt_step_tol
-                and float(np.abs((grad + e["Jg"].T @ y + e["Jh"].T @ z) * scale).max()) <= settings.kkt_tol)):
+        if feasible and _converged(result, normaliser, grad, Jg, Jh, scale, settings):
             return e, "optimal", iteration
-        if y.size:
-            rho = max(rho, 2.0 * float(np.abs(y).max()))
-        if z.size:
-            rho = max(rho, 2.0 * float(np.abs(z).max()))
+        zeta, y, z = result
+        working = _working_set(z, n_in)
+        y, z = y / normaliser, z[:n_in] / normaliser
+        step = max(map(abs, (zeta * scale).tolist()))
+        rho = max(rho, 2.0 * max(map(abs, y.tolist()), default=0.0), 2.0 * max(map(abs, z.tolist()), default=0.0))
         # The QP meets the linearised constraints, so the model's violation after the step is zero.
-        predicted = -(grad @ zeta + 0.5 * zeta @ H @ zeta) + rho * e["violation"]
-        merit = _merit(e, rho)
+        predicted = -(grad @ zeta + 0.5 * (zeta @ H @ zeta)) + rho * e.violation
+        merit = e.cost + rho * e.violation
         if predicted <= 1e-10 * merit + 1e-20:  # a relative decrease the optimum is not worth
             if feasible:
                 return e, "optimal", iteration
             predicted = 1e-300
         trial = model.evaluate(model.twist(zeta, e))
-        ratio = (merit - _merit(trial, rho)) / predicted
-        if ratio < 0.25 and trial["violation"] > e["violation"]:
+        ratio = (merit - trial.cost - rho * trial.violation) / predicted
+        if ratio < 0.25 and trial.violation > e.violation:
             # Second-order correction: the step's drift off curved constraints, undone to first order.
             corrected = _second_order_correction(model, trial)
-            corrected_ratio = (merit - _merit(corrected, rho)) / predicted
+            corrected_ratio = (merit - corrected.cost - rho * corrected.violation) / predicted
             if corrected_ratio > ratio:
                 trial, ratio = corrected, corrected_ratio
-        zeta_step = float(np.abs(zeta).max())
+        zeta_step = max(map(abs, zeta.tolist()))
         if ratio < 0.25:
             radius = max(0.25 * zeta_step, 1e-12)
         elif ratio > 0.75 and zeta_step > 0.8 * radius:
             radius = min(2.0 * radius, settings.max_trust_radius_m)
         if ratio > 1e-4:
             e = trial
-            if step <= settings.step_tol and e["violation"] <= settings.feasibility_tol:
+            if step <= settings.step_tol and e.violation <= settings.feasibility_tol:
                 return e, "optimal", iteration
-    return e, "max_iterations", settings.max_iterations
 
 
-def _prefer(model: _Model, e: dict, preference: Preference, settings: SolverSettings) -> tuple[dict, int]:
+def _converged(qp_solution: tuple[np.ndarray, np.ndarray, np.ndarray], normaliser: float, grad: np.ndarray,
+               Jg: np.ndarray, Jh: np.ndarray, scale: np.ndarray, settings: SolverSettings) -> bool:
+    """Whether a QP solution (normalised multipliers, trust-region entries of z ignored) stops the
+    SQP at a feasible iterate: its step is below `step_tol`, or below `kkt_step_tol` with the
+    Lagrangian's gradient below `kkt_tol`."""
+    zeta, y, z = qp_solution
+    step = max(map(abs, (zeta * scale).tolist()))
+    if step <= settings.step_tol:
+        return True
+    if step > settings.kkt_step_tol:
+        return False
+    lagrangian = grad + (Jg.T @ y + Jh.T @ z[: len(Jh)]) / normaliser
+    return max(map(abs, (lagrangian * scale).tolist())) <= settings.kkt_tol
+
+
+def _prefer(model: _Model, e: _Iterate, preference: Preference, settings: SolverSettings) -> tuple[_Iterate, int]:
     """Lexicographic second phase: Gauss-Newton on the preference within the directions that keep
     every cost row, equality and active inequality where the first phase left them (the null space
     of their Jacobian), each step corrected back onto those values to first order."""
     kept_values, _ = model.kept(e)
-    cost_limit = e["cost"] + 1e-10 + 1e-8 * e["cost"]
-    violation_limit = max(e["violation"], settings.feasibility_tol)
+    cost_limit = e.cost + 1e-10 + 1e-8 * e.cost
+    violation_limit = max(e.violation, settings.feasibility_tol)
     radius = settings.max_rotation_rad * model.size_m
-    rp, Jp = preference(e["T"], e["c"])
+    rp, Jp = preference(e.T, e.c)
     iteration = 0
     for iteration in range(1, settings.max_iterations + 1):
         values, J = model.kept(e)
@@ -505,8 +779,8 @@ def _prefer(model: _Model, e: dict, preference: Preference, settings: SolverSett
         if zeta_step > radius:
             zeta *= radius / zeta_step
         trial = model.evaluate(model.twist(zeta, e))
-        rp_trial, Jp_trial = preference(trial["T"], trial["c"])
-        if trial["cost"] <= cost_limit and trial["violation"] <= violation_limit and rp_trial @ rp_trial < rp @ rp:
+        rp_trial, Jp_trial = preference(trial.T, trial.c)
+        if trial.cost <= cost_limit and trial.violation <= violation_limit and rp_trial @ rp_trial < rp @ rp:
             e, rp, Jp = trial, rp_trial, Jp_trial
             if float(np.abs(zeta * model.scale).max()) <= settings.step_tol:
                 break
@@ -515,16 +789,6 @@ def _prefer(model: _Model, e: dict, preference: Preference, settings: SolverSett
             if radius < settings.step_tol:
                 break
     return e, iteration
-
-
-def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
-    guesses = initial_guesses(problem, model.P)
-    return guesses[int(np.argmin(model.merits(guesses, 1.0)))] if len(guesses) > 1 else guesses[0]
-
-
-def initial_guess(problem: KpamProblem, keypoints_W: Mapping[str, Sequence[float] | np.ndarray]) -> np.ndarray:
-    """The start the solver uses: the candidate of `initial_guesses` with the lowest merit (4x4)."""
-    return _best_guess(problem, _Model(problem, keypoint_matrix(problem, keypoints_W)))
 
 
 def solve_problem(
@@ -543,12 +807,13 @@ def solve_problem(
     """
     start_s = time.perf_counter()
     model = _Model(problem, keypoint_matrix(problem, keypoints_W))
-    e = model.evaluate(np.asarray(initial_T, float) if initial_T is not None else _best_guess(problem, model))
-    e, status, iterations = _sqp(model, e, _workspace_qp(problem, settings), settings)
+    T = np.array(initial_T, float) if initial_T is not None else _best_guess(problem, model)
+    e, status, iterations = _sqp(model, model.evaluate(np.ascontiguousarray(T)), _workspace_qp(problem, settings),
+                                 settings)
     if preference is not None and status == "optimal":
         e, more = _prefer(model, e, preference, settings)
         iterations += more
-    return _finish(problem, e, status, iterations, start_s, settings)
+    return _finish(model, e, status, iterations, start_s, settings)
 
 
 def solve_kpam(

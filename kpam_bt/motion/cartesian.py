@@ -2,9 +2,10 @@
 
 The line of a frame T (the tool frame by default) from X_WT_start to X_WT_goal interpolates the translation linearly and the rotation by
 slerp, with one pose every max_translation_step_m / max_rotation_step_rad (whichever needs more).
-Each pose is solved by IK seeded with the previous solution; a failed solve, or any joint moving
-more than max_joint_jump_rad between neighbours (the solver jumped to another branch, so the
-tool would leave the line between the waypoints), rejects the line. `trajectory_along_path` then
+Each pose is solved by IK seeded with the previous solution (and, where that only finds a far
+branch, with q7 shifted a little); a failed solve, or any joint moving more than
+max_joint_jump_rad between neighbours (the solver jumped to another branch, so the tool would
+leave the line between the waypoints), rejects the line. `trajectory_along_path` then
 times the joint path without stopping at its points.
 
 This is the paper's approach to the place pose: T_approach -> T_action, a straight line along the
@@ -39,6 +40,7 @@ class CartesianConfig:
     max_translation_step_m: float = 0.005
     max_rotation_step_rad: float = math.radians(2.0)
     max_joint_jump_rad: float = 0.15  # between neighbouring waypoints, any joint
+    q7_shifts_rad: tuple[float, ...] = (0.03, -0.03, 0.08, -0.08)  # tried when the seed's q7 leaves only a far branch
     ik: IkConfig = IkConfig()
 
 
@@ -83,11 +85,27 @@ def plan_cartesian_line(
     poses = interpolate_line(X_WT_start, X_WT_goal, config)
     q = [np.asarray(q_start, dtype=float)]
     for i, X in enumerate(poses[1:], start=1):
-        outcome = solve_ik(X, frame=frame, q_seed=q[-1], config=config.ik)
-        if not outcome.success:
+        q_next = _nearest_solution(X, q[-1], frame, config)
+        if q_next is None:
             raise CartesianPathError(i, len(poses) - 1, "no IK solution")
-        jump = float(np.max(np.abs(outcome.q - q[-1])))
+        jump = float(np.max(np.abs(q_next - q[-1])))
         if jump > config.max_joint_jump_rad:
             raise CartesianPathError(i, len(poses) - 1, f"a joint jumps {jump:.3f} rad (limit {config.max_joint_jump_rad})")
-        q.append(np.asarray(outcome.q, dtype=float))
+        q.append(q_next)
     return CartesianPath(poses, np.stack(q))
+
+
+def _nearest_solution(X: np.ndarray, q_previous: np.ndarray, frame: str, config: CartesianConfig) -> np.ndarray | None:
+    """The IK solution for X nearest q_previous. IK keeps the seed's q7 where it can, which near a
+    joint limit may only leave a far branch; then q7 is moved a little (config.q7_shifts_rad) to
+    stay on the arm's branch, and the nearest of those solutions wins."""
+    best: np.ndarray | None = None
+    for shift in (0.0, *config.q7_shifts_rad):
+        seed = q_previous.copy()
+        seed[6] += shift
+        outcome = solve_ik(X, frame=frame, q_seed=seed, config=config.ik)
+        if outcome.success and (best is None or np.max(np.abs(outcome.q - q_previous)) < np.max(np.abs(best - q_previous))):
+            best = np.asarray(outcome.q, dtype=float)
+        if best is not None and np.max(np.abs(best - q_previous)) <= config.max_joint_jump_rad:
+            return best
+    return best

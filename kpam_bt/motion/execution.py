@@ -96,6 +96,11 @@ class TrajectoryExecution:
     def status(self) -> ExecutionStatus:
         return self._status
 
+    @property
+    def steps_taken(self) -> int:
+        """Simulation steps stepped so far."""
+        return self._steps
+
     def advance(self, max_steps: int) -> ExecutionStatus:
         """Step the simulation up to max_steps times along the trajectory; never blocks longer."""
         if self._status.state is not ExecutionState.RUNNING:

@@ -29,6 +29,7 @@ class GripperConfig:
     open_force_N: float = 20.0  # per finger, when opening
     still_speed_m_s: float = 0.001  # both fingers slower than this ...
     still_steps: int = 12  # ... for this many consecutive steps: the fingers have stopped
+    min_motion_s: float = 0.1  # not before this: fingers just commanded have not picked up speed yet
     timeout_s: float = 2.0  # a motion still going after this fails
     closed_width_m: float = 0.002  # narrower than this: closed on nothing
     blocked_margin_m: float = 0.004  # this much short of the commanded opening: something is in the way
@@ -63,13 +64,25 @@ class Gripper:
         self._opened_to_m = self.width_m()
         self._start_motion()
 
+    @property
+    def steps_taken(self) -> int:
+        """Simulation steps stepped since the last open or close."""
+        return self._steps
+
     def width_m(self) -> float:
         """The distance between the finger pads [m]."""
         return self.robot.gripper_width()
 
-    def open(self, width_m: float = 2 * FINGER_MAX_OPENING_M) -> None:
-        """Start opening (or closing) to width_m, 0 to 0.08 m."""
+    def open(self, width_m: float = 2 * FINGER_MAX_OPENING_M, force_N: float | None = None) -> None:
+        """Start opening (or closing) to width_m, 0 to 0.08 m, each finger pushing with at most force_N
+        (default: the config's open force)."""
         self._opened_to_m = float(np.clip(width_m, 0.0, 2 * FINGER_MAX_OPENING_M))
+        self.robot.command_gripper(self._opened_to_m, self.config.open_force_N if force_N is None else force_N)
+        self._start_motion()
+
+    def hold(self) -> None:
+        """Keep the fingers where they are now (no squeezing, no pushing), e.g. after opening was blocked."""
+        self._opened_to_m = self.width_m()
         self.robot.command_gripper(self._opened_to_m, self.config.open_force_N)
         self._start_motion()
 
@@ -88,7 +101,7 @@ class Gripper:
             t = self._steps * self._dt_s
             speeds = [abs(s[1]) for s in p.getJointStates(self.robot.body, FINGER_JOINTS, physicsClientId=self.robot.client)]
             self._still = self._still + 1 if max(speeds) < self.config.still_speed_m_s else 0
-            if self._still >= self.config.still_steps:
+            if self._still >= self.config.still_steps and t >= self.config.min_motion_s:
                 self._status = GripperStatus(ExecutionState.DONE, self.width_m(), t)
                 return self._status
             if t >= self.config.timeout_s:

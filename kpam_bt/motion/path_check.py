@@ -12,7 +12,9 @@ For every configuration of a densely interpolated path (no joint moving more tha
 between two checked configurations), getClosestPoints finds robot links closer than margin_m to an
 obstacle, and, with `check_self_collision`, pairs of robot links (three or more links apart in the
 chain) that penetrate. A held object (`AttachedBody`) is moved with the hand, so it must itself
-clear the obstacles and the arm. The Panda's fixed base (panda_link0) stands on the table and is
+clear the obstacles and the arm; it is either a mirrored cell body or, when the caller gives its
+vertices, a convex proxy of what perception saw of it (built once per vertex set), which then
+stands in for the cell body of that name (the body's own mirrored shapes are ignored). The Panda's fixed base (panda_link0) stands on the table and is
 not checked. Allowances tolerate chosen link-body contacts from a point of the path on (the fingers
 on the object at the final grasp configuration).
 """
@@ -55,12 +57,17 @@ class Allowance:
     until_fraction: float = 1.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class AttachedBody:
-    """A held cell body that moves with the hand: its frame O is at X_HO in the panda_hand frame H."""
+    """A held cell body that moves with the hand: its frame O is at X_HO in the panda_hand frame H.
+
+    vertices_O: None to carry the body's own mirrored collision shapes; else (N, 3) points in O
+    whose convex hull is the held object's collision proxy.
+    """
 
     body: str
     X_HO: np.ndarray
+    vertices_O: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -182,6 +189,7 @@ class PathChecker:
                     mirror_body = p.createMultiBody(0.0, shape, physicsClientId=client)
                     self._shapes.append(_MirrorShape(name, body, link, X_IS, mirror_body))
         self._self_pairs = _self_collision_pairs(self._robot) if config.check_self_collision else []
+        self._proxies: dict[bytes, _MirrorShape] = {}
         self.sync()
 
     def close(self) -> None:
@@ -217,7 +225,7 @@ class PathChecker:
         width = self.live_robot.gripper_width() if finger_width_m is None else finger_width_m
         self._robot.set_gripper_width(width)
         attached_shapes = self._attached_shapes(attached)
-        obstacles = [s for s in self._shapes if s not in attached_shapes]
+        obstacles = self._obstacles(attached)
         lengths = np.abs(np.diff(q_path, axis=0)).sum(axis=1)
         total = float(lengths.sum()) or 1.0
         done = 0.0
@@ -238,8 +246,7 @@ class PathChecker:
     def highest_obstacle_point_m(self, attached: AttachedBody | None = None) -> float:
         """The top of the highest mirrored obstacle (axis-aligned bounds), the held object excluded [m]."""
         self.sync()
-        held = self._attached_shapes(attached)
-        return max(p.getAABB(s.mirror_body, physicsClientId=self._client)[1][2] for s in self._shapes if s not in held)
+        return max(p.getAABB(s.mirror_body, physicsClientId=self._client)[1][2] for s in self._obstacles(attached))
 
     def lowest_held_point_m(self, q: np.ndarray, finger_width_m: float | None = None, attached: AttachedBody | None = None) -> float:
         """The lowest point of the hand, the fingers and the held object at q (axis-aligned bounds) [m]."""
@@ -253,7 +260,23 @@ class PathChecker:
         return min(b[0][2] for b in bounds)
 
     def _attached_shapes(self, attached: AttachedBody | None) -> list[_MirrorShape]:
-        return [s for s in self._shapes if attached is not None and s.name == attached.body]
+        """What moves with the hand: the named body's mirrored shapes, or its proxy."""
+        if attached is None:
+            return []
+        if attached.vertices_O is None:
+            return [s for s in self._shapes if s.name == attached.body]
+        vertices_O = np.ascontiguousarray(attached.vertices_O, dtype=float)
+        key = vertices_O.tobytes()
+        if key not in self._proxies:
+            vertices = vertices_O.tolist()
+            shape = p.createCollisionShape(p.GEOM_MESH, vertices=vertices, physicsClientId=self._client)
+            body = p.createMultiBody(0.0, shape, basePosition=[0.0, 0.0, -10.0], physicsClientId=self._client)
+            self._proxies[key] = _MirrorShape(attached.body, -1, -1, np.eye(4), body)
+        return [self._proxies[key]]
+
+    def _obstacles(self, attached: AttachedBody | None) -> list[_MirrorShape]:
+        """Every mirrored shape except the held body's."""
+        return [s for s in self._shapes if attached is None or s.name != attached.body]
 
     def _pose(self, q: np.ndarray, attached: AttachedBody | None, attached_shapes: list[_MirrorShape]) -> None:
         """Put the mirror robot at q and the held object's shapes where the hand carries them."""
@@ -262,7 +285,8 @@ class PathChecker:
             return
         X_WH = self._robot.X_WL(HAND_LINK)
         for s in attached_shapes:
-            X_WS = X_WH @ attached.X_HO @ self._X_OI(s.live_body) @ s.X_IS
+            X_OS = s.X_IS if s.live_body < 0 else self._X_OI(s.live_body) @ s.X_IS  # a proxy's vertices are in O
+            X_WS = X_WH @ attached.X_HO @ X_OS
             p.resetBasePositionAndOrientation(s.mirror_body, *to_pos_quat(X_WS), physicsClientId=self._client)
 
     def check_or_raise(self, path: np.ndarray, **kwargs: object) -> PathCheckResult:

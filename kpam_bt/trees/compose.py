@@ -5,7 +5,7 @@ Data flow (DESIGN.md; keys in `kpam_bt.trees.dataflow`), recoveries from the ins
     mug_on_rack {-}
         Pick and place (recoveries <= R)      regrasp on GRASP_FAILED | GRASP_LOST:
             Pick and place attempt {-}          open, back off, next grasp candidate, then all again
-                Forget earlier views, Start from the best kPAM solution
+                Forget earlier views and clouds, Start from the best kPAM solution
                 Perception (recoveries <= V)  next viewpoint on LOW_CONFIDENCE | NO_OBJECT
                     Perceive, FuseKeypoints, CheckKeypointConfidence
                 Solve kPAM (recoveries <= K)  next kPAM solution (free DoF) on UNREACHABLE;
@@ -84,6 +84,7 @@ def pick_and_place(name: str, options: TreeOptions, skills: SkillSource) -> Beha
         memory=True,
         children=[
             *([] if options.single_view else [forget("Forget earlier views", keys.KEYPOINT_VIEWS)]),
+            forget("Forget earlier clouds", keys.OBJECT_POINTS),
             forget("Start from the best kPAM solution", keys.KPAM_SOLUTION_INDEX),
             _perceive(options, skills),
             _solve(options, skills),

@@ -12,6 +12,10 @@ KEYPOINT_VIEWS = "keypoint_views"
 """tuple of KeypointEstimate: the views of this perception round. FuseKeypoints (in and out); forgotten when a
 pick attempt starts (the object may have moved)."""
 
+OBJECT_POINTS = "object_points"
+"""ndarray (N, 3) [m]: the object's segmented points from every view of this perception round. Perceive (in and
+out) -> MoveToViewpoint (where to look), PlanGrasp; forgotten when a pick attempt starts."""
+
 KEYPOINTS = "keypoints"
 """KeypointEstimate fused over the round's views. FuseKeypoints -> CheckKeypointConfidence, SolveKpam, PlanGrasp,
 RePerceive (the pre-grasp reference)."""

@@ -1,0 +1,256 @@
+"""One trial: task -> cell -> object -> resources -> tree -> executive -> judge -> result.
+
+    result = run_trial("mug_on_rack", seed=3)             # the task's own tree, test instance 3
+    result.as_dict()                                      # the run JSON of DESIGN.md
+
+The seed fixes everything: the object (the category's test-split instance with index = seed,
+unless an asset directory is given), its start pose on the table, the cameras' depth noise, the
+sampling planner's stream and the detector's noise. The tree never reads ground truth; the trial
+hands ground truth to two parties only: the oracle detector stage (as a callable in
+``Resources.extras``, see kpam_bt/skills/perception_stage.py) and the judge, after the tree ends.
+
+A task failure is a result (``success`` false, ``failure_reason`` from the failing skill's error
+report, or from the judge when the tree finished but the physics check fails). Bad input (an
+unknown task, tree or asset directory, a tree for another category) raises a `UserInputError`.
+A recording is written only when `rerun_path` is given, atomically (kpam_bt/viz/recorder.py).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kpam_bt import registry
+from kpam_bt.errors import AssetError, SpecError
+from kpam_bt.task import Task, load_task
+
+DEFAULT_TICK_BUDGET = 4000  # ticks; a motion tick is 0.1 s of simulated time
+DEFAULT_TIMEOUT_S = 600.0  # wall-clock seconds of ticking
+WRIST_CAMERA_PX = (320, 240)  # the wrist camera's image; the fixed camera keeps the cell's default (640 x 480)
+WRIST_FOV_Y_DEG = 42.5  # the cell's default field of view
+JUDGE = "judge"
+"""The ``failure_reason.skill`` (and ``code``) of a trial whose tree succeeded but whose physics check failed."""
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    """One trial's run JSON (DESIGN.md): what ran, whether it succeeded and why not, metrics, timings, recoveries.
+
+    `failure_reason` is None on success, else ``{"code", "message", "skill"}``; `metrics` are the
+    judge's (SI units); `timings` are seconds unless a key says ``_ms``; `recoveries` lists every
+    recovery that fired (``{"name", "code", "skill", "message"}``), in order.
+    """
+
+    task: str
+    seed: int
+    tree: str
+    object: str
+    success: bool
+    failure_reason: dict[str, str] | None
+    metrics: dict[str, float]
+    timings: dict[str, Any]
+    recoveries: list[dict[str, str]]
+    ticks: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def trial_asset(task: Task, seed: int, object_dir: str | Path | None, scratch: Path):
+    """The trial's object: the asset directory given (checked against the task's category), or the seed's test instance."""
+    from kpam_bt.world.objects.asset import load_asset
+
+    if object_dir is None:
+        return load_asset(registry.load("category", task.category).generate("test", seed, scratch))
+    asset = load_asset(object_dir)
+    if asset.category != task.category:
+        raise AssetError(
+            f"{Path(object_dir) / 'object.yaml'}: category: '{asset.category}' does not fit task "
+            f"'{task.name}', whose category is '{task.category}'"
+        )
+    return asset
+
+
+def trial_cell(task: Task, asset: Any, seed: int):
+    """The task's cell with the trial's cameras, `asset` dropped in the start area as the seed draws it (close it)."""
+    from kpam_bt.world.camera import CameraConfig, CameraIntrinsics
+    from kpam_bt.world.cell import Cell
+
+    wrist = CameraConfig(intrinsics=CameraIntrinsics.from_fov(*WRIST_CAMERA_PX, WRIST_FOV_Y_DEG))
+    cell = Cell.build(fixtures=task.scene.fixtures, camera_configs={"wrist": wrist}, noise_seed=seed)
+    try:
+        cell.drop_object(asset, np.random.default_rng(seed), pose=task.scene.object_pose)
+    except BaseException:
+        cell.close()
+        raise
+    return cell
+
+
+def _point_target_W(task: Task, keypoint: str, frames: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Where the spec puts `keypoint`: the first point-to-point term on it, resolved in the world frame."""
+    from kpam_bt.kpam.spec import PointToPoint
+    from kpam_bt.transforms import transform_points
+
+    for term in task.kpam.terms:
+        if isinstance(term, PointToPoint) and term.keypoint == keypoint:
+            return transform_points(frames[term.frame], np.asarray(term.target, float))
+    raise SpecError(f"{task.source.name}: kpam: no point_to_point term on '{keypoint}', which the judge of this task needs")
+
+
+def judge_trial(task: Task, cell: Any):
+    """The physics judge of the task's (category, fixture) on the cell as the tree left it: a `Verdict`."""
+    from kpam_bt.eval import judges
+    from kpam_bt.world.layout import fixture_frames
+
+    frames = fixture_frames(cell.layout)
+    keypoints_O = cell.asset.keypoints_O
+    fixtures = set(task.scene.fixtures)
+    if task.category == "mug" and "rack" in fixtures:
+        return judges.judge_mug_on_rack(
+            cell.client, cell.bodies, keypoints_O,
+            peg_base_W=frames["rack/peg_base"][:3, 3], peg_tip_W=frames["rack/peg_tip"][:3, 3],
+        )
+    if task.category == "mug" and "shelf" in fixtures:
+        return judges.judge_mug_on_shelf(
+            cell.client, cell.bodies, keypoints_O, bottom_center_target_W=_point_target_W(task, "bottom_center", frames)
+        )
+    if task.category == "shoe" and "shoe_rack" in fixtures:
+        return judges.judge_shoe_on_rack(
+            cell.client, cell.bodies, keypoints_O,
+            toe_bottom_target_W=_point_target_W(task, "toe_bottom", frames),
+            heel_bottom_target_W=_point_target_W(task, "heel_bottom", frames),
+        )
+    raise SpecError(
+        f"{task.source.name}: no judge for a {task.category} task with fixtures {sorted(fixtures)} "
+        "(judged: mug + rack, mug + shelf, shoe + shoe_rack)"
+    )
+
+
+def ground_truth_keypoints(cell: Any) -> Callable[[], dict[str, np.ndarray]]:
+    """The oracle's ground truth: the object's true keypoints now, name -> p_W (3,) [m]."""
+    from kpam_bt.transforms import transform_points
+
+    def keypoints_W() -> dict[str, np.ndarray]:
+        X_WO = cell.X_WO()
+        return {name: transform_points(X_WO, p_O) for name, p_O in cell.asset.keypoints_O.items()}
+
+    return keypoints_W
+
+
+class _TickRecorder:
+    """The executive's per-tick callback when recording: robot and object poses, the tree's status."""
+
+    def __init__(self, recorder: Any, cell: Any):
+        self.recorder, self.cell = recorder, cell
+
+    def start(self) -> None:
+        cell, recorder = self.cell, self.recorder
+        recorder.set_time(tick=0, sim_time_s=cell.sim_time_s)
+        recorder.log_fixture("table", cell.client, cell.bodies["table"])
+        for name in cell.bodies:
+            if name not in ("floor", "table", "robot", "object"):
+                recorder.log_fixture(name, cell.client, cell.bodies[name])
+        self._log_state()
+        recorder.set_time(tick=1, sim_time_s=cell.sim_time_s)
+
+    def _log_state(self) -> None:
+        cell, asset = self.cell, self.cell.asset
+        self.recorder.log_robot(cell.robot)
+        self.recorder.log_object(asset.name, cell.client, cell.bodies["object"], cell.X_WO(), asset.category, asset.keypoints_O)
+
+    def __call__(self, snapshot: Any) -> None:
+        self.recorder.set_time(tick=snapshot.tick, sim_time_s=self.cell.sim_time_s)
+        self._log_state()
+        self.recorder.log_status(f"tick {snapshot.tick}: {snapshot.status.name} at {snapshot.tip}")
+        self.recorder.log_status(snapshot.text, level="DEBUG")
+        self.recorder.set_time(tick=snapshot.tick + 1, sim_time_s=self.cell.sim_time_s)
+
+
+def run_trial(
+    task_name_or_path: str | Path,
+    seed: int,
+    *,
+    tree: str | None = None,
+    object_dir: str | Path | None = None,
+    rerun_path: str | Path | None = None,
+    tick_budget: int = DEFAULT_TICK_BUDGET,
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+    tree_options: Mapping[str, Any] | None = None,
+) -> TrialResult:
+    """Run one trial of a task (a shipped name or a task file) with `tree` (default: the task's own).
+
+    `tree_options` are passed to the tree builder (TreeOptions fields, e.g. ``max_new_views``).
+    """
+    from kpam_bt.executive import run_tree
+    from kpam_bt.manipulation.toolbox import Toolbox, ToolboxConfig
+    from kpam_bt.skills.base import Resources
+    from kpam_bt.skills.perception_stage import ORACLE_GROUND_TRUTH
+    from kpam_bt.world.scene_cmd import category_keypoints
+
+    start_s = time.perf_counter()
+    task = load_task(task_name_or_path)
+    tree_name = tree or task.tree
+    root = registry.load("tree", tree_name)(task, **dict(tree_options or {}))
+    with ExitStack() as stack:
+        scratch = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="kpam_bt_trial_")))
+        asset = trial_asset(task, seed, object_dir, scratch)
+        cell = stack.enter_context(trial_cell(task, asset, seed))
+        toolbox = stack.enter_context(Toolbox.for_cell(cell, ToolboxConfig(seed=seed)))
+        recorder = None
+        on_tick = None
+        if rerun_path is not None:
+            from kpam_bt.viz.recorder import Recorder
+
+            recorder = stack.enter_context(Recorder(rerun_path, category_keypoints()))
+            on_tick = _TickRecorder(recorder, cell)
+            on_tick.start()
+        resources = Resources(
+            task=task,
+            cell=cell,
+            recorder=recorder,
+            extras={ORACLE_GROUND_TRUTH: ground_truth_keypoints(cell), "toolbox": toolbox, "seed": seed},
+        )
+        build_s = time.perf_counter() - start_s
+        execution = run_tree(root, resources, tick_budget=tick_budget, timeout_s=timeout_s, on_tick=on_tick)
+        judge_start_s = time.perf_counter()
+        metrics: dict[str, float] = {}
+        failure = None if execution.failure_reason is None else execution.failure_reason.as_dict()
+        if execution.success:
+            verdict = judge_trial(task, cell)
+            metrics = dict(verdict.metrics)
+            if not verdict.success:
+                failure = {"code": JUDGE.upper(), "message": verdict.reason or "", "skill": JUDGE}
+        judge_s = time.perf_counter() - judge_start_s
+        if recorder is not None:
+            for name, value in metrics.items():
+                recorder.log_scalar(f"judge/{name}", value)
+            recorder.log_status("success" if failure is None else f"failed: {failure['message']}", "INFO" if failure is None else "WARN")
+        sim_time_s = cell.sim_time_s
+    run = execution.as_dict()
+    timings = {
+        "total_s": time.perf_counter() - start_s,
+        "build_s": build_s,
+        **{key: value for key, value in run["timings"].items() if key != "skills_s"},
+        "judge_s": judge_s,
+        "sim_time_s": sim_time_s,
+        "skills_s": run["timings"]["skills_s"],
+    }
+    return TrialResult(
+        task=task.name,
+        seed=seed,
+        tree=tree_name,
+        object=asset.name,
+        success=failure is None,
+        failure_reason=failure,
+        metrics=metrics,
+        timings=timings,
+        recoveries=run["recoveries"],
+        ticks=execution.ticks,
+    )

@@ -1,0 +1,31 @@
+"""`kpam-bt run TASK [--seed N] [--tree NAME] [--object DIR] [--rerun FILE.rrd] [--json]`: one trial end to end.
+
+Prints what ran and how it ended; with --json the last line is the run JSON (DESIGN.md). A task
+failure exits 0 (it is a result); bad input exits 2 (kpam_bt.cli turns the UserInputError into
+one line per problem).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from kpam_bt.eval.trial import run_trial
+
+
+def main(args: argparse.Namespace) -> int:
+    result = run_trial(args.task, args.seed, tree=args.tree, object_dir=args.object_dir, rerun_path=args.rerun_path)
+    reason = result.failure_reason
+    outcome = "success" if reason is None else f"FAILED: {reason['code']} from {reason['skill']}: {reason['message']}"
+    print(f"kpam-bt run: {result.task} seed {result.seed}, tree {result.tree}, object {result.object}: {outcome}")
+    for record in result.recoveries:
+        print(f"  recovery '{record['name']}' on {record['code']} from {record['skill']}: {record['message']}")
+    print(
+        f"  {result.ticks} ticks, {result.timings['sim_time_s']:.1f} s simulated, {result.timings['total_s']:.1f} s wall"
+        + "".join(f"; {name} {value:.4g}" for name, value in result.metrics.items())
+    )
+    if args.rerun_path:
+        print(f"  recording: {args.rerun_path}")
+    if args.json:
+        print(json.dumps(result.as_dict()))
+    return 0

@@ -1,0 +1,175 @@
+"""Moving with (or without) a held object, placing it along a straight line, letting go, backing off.
+
+- `move_tool_to`: a collision-free motion of the tool to a pose (viewpoints, the holding pose for
+  re-perception, the pre-place pose); with a `HeldObject` its proxy is carried in the path check
+  and the grasp is watched (GRASP_LOST).
+- `place_along`: the straight line from the pre-place pose to the place pose (the paper's
+  T_approach -> T_action), the held object allowed to touch the target fixture.
+- `release`: open the gripper, handing over to the next motion as soon as the fingers are clear.
+- `retreat`: a straight line of the tool, e.g. back along its approach axis after release.
+- `placeable`: the grasp planner's filter that also asks that the place, pre-place and retreat
+  poses a grasp would lead to are reachable (a grasp is only worth making if it can be placed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from kpam_bt.manipulation.held import HeldObject
+from kpam_bt.manipulation.motion import MotionSequence, PlanningError
+from kpam_bt.manipulation.pick import HAND_LINKS
+from kpam_bt.manipulation.stages import check_held, free_motion, ik_or_raise, line_motion, open_gripper, tool_pose_now
+from kpam_bt.manipulation.toolbox import Toolbox
+from kpam_bt.motion.cartesian import CartesianPathError, plan_cartesian_line
+from kpam_bt.motion.ik import solve_ik
+from kpam_bt.motion.kinematics import TOOL_FRAME
+from kpam_bt.motion.path_check import ATTACHED, Allowance
+from kpam_bt.skills.codes import ErrorCode
+from kpam_bt.world.cell import Cell
+from kpam_bt.world.layout import FIXTURE_NAMES
+
+RELEASE_CLEARANCE_M = 0.008  # release is done once each finger is this far off the object ...
+RELEASE_FORCE_N = 20.0  # ... and the fingers go on opening, with this force, to the release width
+
+
+def _fixtures(cell: Cell) -> tuple[str, ...]:
+    return tuple(name for name in cell.bodies if name in FIXTURE_NAMES)
+
+
+def move_tool_to(
+    toolbox: Toolbox,
+    cell: Cell,
+    X_WT_goal: np.ndarray,
+    *,
+    held: HeldObject | None = None,
+    q_seed: np.ndarray | None = None,
+) -> MotionSequence:
+    """A collision-free motion putting the tool at X_WT_goal, carrying `held` if given; the goal
+    configuration is the IK solution nearest q_seed (default: the arm's configuration then)."""
+
+    def move():
+        q = ik_or_raise(toolbox, X_WT_goal, "move", q_seed)
+        if held is None:
+            return free_motion(toolbox, q, "move")
+        return free_motion(toolbox, q, "move", attached=held.attached(), held_body=held.body)
+
+    stages = [("move", move)]
+    if held is not None:
+        stages.append(("verify", lambda: check_held(toolbox, held.body, ErrorCode.GRASP_LOST)))
+    return MotionSequence("move_tool_to", stages)
+
+
+def place_along(
+    toolbox: Toolbox,
+    cell: Cell,
+    X_WT_preplace: np.ndarray,
+    X_WT_place: np.ndarray,
+    *,
+    held: HeldObject,
+    targets: Sequence[str] | None = None,
+    max_offset_m: float = 0.01,
+) -> MotionSequence:
+    """The straight line from the pre-place pose (where the tool must be, within max_offset_m) to
+    the place pose; the held object may touch the target fixtures (default: every fixture of the cell)."""
+    fixtures = _fixtures(cell) if targets is None else tuple(targets)
+
+    def place():
+        offset_m = float(np.linalg.norm(tool_pose_now(toolbox)[:3, 3] - X_WT_preplace[:3, 3]))
+        if offset_m > max_offset_m:
+            raise PlanningError(ErrorCode.UNREACHABLE, f"place: the tool is {100 * offset_m:.1f} cm from the pre-place pose")
+        touch = tuple(Allowance(name, (ATTACHED,)) for name in fixtures)
+        return line_motion(
+            toolbox,
+            X_WT_place,
+            "place",
+            attached=held.attached(),
+            allowances=touch,
+            allowed=fixtures,
+            held_body=held.body,
+            ends_in_contact=True,
+        )
+
+    return MotionSequence("place_along", (("place", place),))
+
+
+def preplace_configuration(
+    toolbox: Toolbox, X_WT_preplace: np.ndarray, X_WT_place: np.ndarray, q_seed: np.ndarray
+) -> np.ndarray:
+    """A configuration at the pre-place pose from which the arm can follow the place line: IK at the
+    place pose (nearest q_seed), walked back along the line. PlanningError UNREACHABLE otherwise."""
+    q_place = ik_or_raise(toolbox, X_WT_place, "place", q_seed)
+    try:
+        return plan_cartesian_line(X_WT_place, X_WT_preplace, q_place, TOOL_FRAME, toolbox.config.planner.cartesian).q[-1]
+    except CartesianPathError as error:
+        raise PlanningError(ErrorCode.UNREACHABLE, f"pre-place: {error}") from error
+
+
+def release(toolbox: Toolbox, cell: Cell, width_m: float = 0.08) -> MotionSequence:
+    """Open the gripper to width_m; done as soon as each finger is RELEASE_CLEARANCE_M off the object.
+
+    The fingers go on opening while the next motion (the retreat) starts: a released object that
+    swings or settles (a mug turning on its peg) has no time to close on a finger still inside it.
+    """
+
+    def open_hand():
+        clear_at_m = min(toolbox.gripper.width_m() + 2 * RELEASE_CLEARANCE_M, width_m)
+        return open_gripper(toolbox, width_m, RELEASE_FORCE_N, done_at_width_m=clear_at_m)
+
+    return MotionSequence("release", (("open", open_hand),))
+
+
+def retreat(
+    toolbox: Toolbox, cell: Cell, direction_W: np.ndarray, distance_m: float, *, body: str = "object"
+) -> MotionSequence:
+    """A straight line of the tool distance_m along direction_W; the hand may brush the released `body`."""
+
+    def back_off():
+        X_WT_goal = tool_pose_now(toolbox)
+        X_WT_goal[:3, 3] += distance_m * np.asarray(direction_W, float) / np.linalg.norm(direction_W)
+        brush = Allowance(body, HAND_LINKS)
+        return line_motion(
+            toolbox, X_WT_goal, "retreat", allowances=(brush,), allowed=(body,), speed_fraction=toolbox.config.retreat_speed_fraction
+        )
+
+    return MotionSequence("retreat", (("retreat", back_off),))
+
+
+def placeable(
+    toolbox: Toolbox,
+    q_seed: np.ndarray,
+    T_action: np.ndarray,
+    T_approach: np.ndarray,
+    retreats_W: Sequence[np.ndarray] = (),
+) -> Callable[[np.ndarray], bool]:
+    """The grasp planner's filter for a pick that is to be placed: IK (seeded at q_seed) reaches the
+    grasp X_WG and the pre-place pose T_approach X_WG, and the arm can follow the straight lines from
+    there to the place pose T_action X_WG and on by each displacement of `retreats_W` (world
+    vectors [m]) -- the lines `place_along` and `retreat` will move along -- without the arm
+    touching the cell."""
+    cartesian = toolbox.config.planner.cartesian
+    _ignore_object = (Allowance("object"),)  # it will be in the hand, not where it stands now
+
+    def test(X_WG: np.ndarray) -> bool:
+        if not solve_ik(X_WG, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik).success:
+            return False
+        X_WT = T_approach @ X_WG
+        q = solve_ik(X_WT, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik).q
+        if q is None:
+            return False
+        goals = [T_action @ X_WG]
+        for displacement_W in retreats_W:
+            goals.append(goals[-1].copy())
+            goals[-1][:3, 3] += displacement_W
+        path = [q[None, :]]
+        try:
+            for X_WT_next in goals:
+                path.append(plan_cartesian_line(X_WT, X_WT_next, path[-1][-1], TOOL_FRAME, cartesian).q[1:])
+                X_WT = X_WT_next
+        except CartesianPathError:
+            return False
+        # The arm alone (the object's proxy is not known before the grasp) must clear the cell.
+        return toolbox.checker.check(np.concatenate(path), allowances=_ignore_object).collision_free
+
+    return test

@@ -1,0 +1,136 @@
+"""The planning steps the primitives are made of: IK to a tool pose, a checked free-space motion,
+a checked straight line of the tool, and the gripper's commands, each returning a `Motion`.
+
+Each runs when its stage starts (see `MotionSequence`), from the arm's configuration at that
+moment, and raises a `PlanningError` when it cannot plan: UNREACHABLE for a pose without IK or a
+line IK cannot follow, COLLISION for a path the checker refuses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from kpam_bt.manipulation.motion import Check, ExecutionMotion, GripperMotion, Motion, PlanningError
+from kpam_bt.manipulation.toolbox import Toolbox
+from kpam_bt.motion.cartesian import CartesianPathError, plan_cartesian_line
+from kpam_bt.motion.execution import TrajectoryExecution
+from kpam_bt.motion.ik import solve_ik
+from kpam_bt.motion.kinematics import TOOL_FRAME
+from kpam_bt.motion.path_check import Allowance, AttachedBody
+from kpam_bt.motion.planner import NoPathFound, plan_motion
+from kpam_bt.motion.trajectory import trajectory_along_path
+from kpam_bt.skills.codes import ErrorCode
+
+
+def tool_pose_now(toolbox: Toolbox) -> np.ndarray:
+    """X_WT of the arm's configuration now, by the same kinematics the planners use."""
+    return toolbox.panda.fk(toolbox.cell.robot.q(), TOOL_FRAME)
+
+
+def ik_or_raise(toolbox: Toolbox, X_WT: np.ndarray, what: str, q_seed: np.ndarray | None = None) -> np.ndarray:
+    """Arm angles putting the tool at X_WT (nearest the seed, default: now), or PlanningError UNREACHABLE."""
+    seed = toolbox.cell.robot.q() if q_seed is None else q_seed
+    result = solve_ik(X_WT, frame=TOOL_FRAME, q_seed=seed, config=toolbox.config.ik)
+    if not result.success:
+        raise PlanningError(ErrorCode.UNREACHABLE, f"{what}: no IK solution for the tool at {np.round(X_WT[:3, 3], 3).tolist()}")
+    return result.q
+
+
+def _execution(
+    toolbox: Toolbox, trajectory, allowed: Sequence[str], held_body: str | None, ends_in_contact: bool = False
+) -> ExecutionMotion:
+    cell = toolbox.cell
+    held_id = cell.bodies[held_body] if held_body is not None else None
+    execution = TrajectoryExecution(
+        cell.robot,
+        trajectory,
+        toolbox.config.contact_execution if ends_in_contact else toolbox.config.execution,
+        allowed_contact_bodies=tuple(cell.bodies[name] for name in allowed),
+        held_body=held_id,
+        body_names=cell.bodies,
+    )
+    return ExecutionMotion(execution, (toolbox.gripper, held_id) if held_id is not None else None, ends_in_contact)
+
+
+def free_motion(
+    toolbox: Toolbox,
+    q_goal: np.ndarray,
+    what: str,
+    *,
+    finger_width_m: float | None = None,
+    attached: AttachedBody | None = None,
+    allowances: Sequence[Allowance] = (),
+    allowed: Sequence[str] = (),
+    held_body: str | None = None,
+) -> Motion:
+    """A checked collision-free joint motion to q_goal (direct, lift-move-descend or RRT-Connect)."""
+    try:
+        plan = plan_motion(
+            toolbox.cell.robot.q(),
+            q_goal,
+            toolbox.checker,
+            toolbox.limits,
+            toolbox.rng,
+            toolbox.config.planner,
+            finger_width_m=finger_width_m,
+            allowances=allowances,
+            attached=attached,
+        )
+    except NoPathFound as error:
+        raise PlanningError(ErrorCode.COLLISION, f"{what}: {error}") from error
+    return _execution(toolbox, plan.trajectory, allowed, held_body)
+
+
+def line_motion(
+    toolbox: Toolbox,
+    X_WT_goal: np.ndarray,
+    what: str,
+    *,
+    finger_width_m: float | None = None,
+    attached: AttachedBody | None = None,
+    allowances: Sequence[Allowance] = (),
+    allowed: Sequence[str] = (),
+    held_body: str | None = None,
+    ends_in_contact: bool = False,
+    speed_fraction: float | None = None,
+) -> Motion:
+    """A checked straight line of the tool from where it is now to X_WT_goal (`ends_in_contact`:
+    the arm may stop a little short, against what it touches, see ToolboxConfig.contact_execution;
+    speed_fraction defaults to ToolboxConfig.line_speed_fraction)."""
+    q_start = toolbox.cell.robot.q()
+    try:
+        path = plan_cartesian_line(tool_pose_now(toolbox), X_WT_goal, q_start, TOOL_FRAME, toolbox.config.planner.cartesian)
+    except CartesianPathError as error:
+        raise PlanningError(ErrorCode.UNREACHABLE, f"{what}: {error}") from error
+    speed = toolbox.config.line_speed_fraction if speed_fraction is None else speed_fraction
+    trajectory = trajectory_along_path(path.q, toolbox.limits, speed)
+    executed = trajectory.path_samples(toolbox.checker.config.max_step_rad)
+    result = toolbox.checker.check(executed, finger_width_m, allowances, attached)
+    if not result.collision_free:
+        raise PlanningError(ErrorCode.COLLISION, f"{what}: {result.describe()}")
+    return _execution(toolbox, trajectory, allowed, held_body, ends_in_contact)
+
+
+def open_gripper(
+    toolbox: Toolbox, width_m: float, force_N: float | None = None, done_at_width_m: float | None = None
+) -> Motion:
+    """Open to width_m; with done_at_width_m, done as soon as the fingers are that far apart."""
+    done_early = None if done_at_width_m is None else (lambda gripper: gripper.width_m() >= done_at_width_m)
+    return GripperMotion(toolbox.gripper, lambda gripper: gripper.open(width_m, force_N), done_early)
+
+
+def close_gripper(toolbox: Toolbox) -> Motion:
+    return GripperMotion(toolbox.gripper, lambda gripper: gripper.close(toolbox.config.grip_force_N))
+
+
+def check_held(toolbox: Toolbox, body: str, code: ErrorCode) -> Motion:
+    """DONE if the gripper holds the cell body now, else FAILED with `code` (GRASP_FAILED, GRASP_LOST)."""
+    body_id = toolbox.cell.bodies[body]
+
+    def test() -> str | None:
+        check = toolbox.gripper.grasp_check(body_id)
+        return None if check.held else f"not held: {check.reason}"
+
+    return Check(code, test)

@@ -1,0 +1,68 @@
+"""What every motion primitive of one cell shares: models, checker, limits and configs, built once.
+
+Build the toolbox after the object is in the cell (`Toolbox.for_cell(cell)`): the path checker
+copies the cell's collision geometry when it is made. Close it (or use it as a context manager)
+to disconnect the checker's mirror client.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kpam_bt.motion.execution import ExecutionConfig
+from kpam_bt.motion.grasp import GraspPlannerConfig
+from kpam_bt.motion.gripper import Gripper, GripperConfig
+from kpam_bt.motion.ik import IkConfig
+from kpam_bt.motion.kinematics import PandaModel, panda_model
+from kpam_bt.motion.path_check import PathCheckConfig, PathChecker
+from kpam_bt.motion.planner import PlannerConfig
+from kpam_bt.motion.trajectory import JointSpeedLimits, panda_speed_limits
+from kpam_bt.world.cell import Cell
+
+
+@dataclass(frozen=True)
+class ToolboxConfig:
+    """Speeds, tolerances and planner settings of the primitives (SI units)."""
+
+    speed_fraction: float = 0.6  # of the Panda's joint velocity limits, free-space moves
+    line_speed_fraction: float = 0.25  # straight lines near contact: approach, place, lift
+    retreat_speed_fraction: float = 0.5  # backing off a released object: faster than it can swing or settle onto a finger
+    ik: IkConfig = IkConfig()
+    planner: PlannerConfig = PlannerConfig()
+    path_check: PathCheckConfig = PathCheckConfig()
+    execution: ExecutionConfig = ExecutionConfig()
+    # Lines that end in contact (approach to a grasp, placing): the arm may stop a little short, held by what it touches.
+    contact_execution: ExecutionConfig = ExecutionConfig(goal_tolerance_rad=0.01, goal_velocity_tolerance_rad_s=0.05)
+    gripper: GripperConfig = GripperConfig()
+    grasp_planner: GraspPlannerConfig = field(default_factory=lambda: GraspPlannerConfig(max_grasps=20))
+    grip_force_N: float = 40.0  # per finger
+    seed: int = 0  # the sampling planner's random stream
+
+
+class Toolbox:
+    """The shared resources of the primitives acting on one cell."""
+
+    def __init__(self, cell: Cell, config: ToolboxConfig = ToolboxConfig()):
+        self.cell = cell
+        self.config = config
+        self.panda: PandaModel = panda_model()
+        self.checker = PathChecker(cell.robot, cell.bodies, config.path_check)
+        self.limits: JointSpeedLimits = panda_speed_limits()
+        self.gripper = Gripper(cell.robot, config.gripper)
+        self.rng = np.random.default_rng(config.seed)
+
+    @classmethod
+    def for_cell(cls, cell: Cell, config: ToolboxConfig = ToolboxConfig()) -> Toolbox:
+        """The toolbox of a cell that already holds its object."""
+        return cls(cell, config)
+
+    def close(self) -> None:
+        self.checker.close()
+
+    def __enter__(self) -> Toolbox:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

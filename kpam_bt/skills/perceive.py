@@ -1,0 +1,68 @@
+"""Perceive: capture a camera, segment the object, detect its keypoints with confidence (one view)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from py_trees.common import Status
+from py_trees.ports import NoDataAvailable, PortInformation
+
+from kpam_bt.perception.keypoints import KeypointEstimate
+from kpam_bt.skills.base import Skill
+from kpam_bt.skills.codes import ErrorCode
+from kpam_bt.trees import dataflow as keys
+
+
+class Perceive(Skill):
+    """Capture a view, segment the object and detect its keypoints with confidence.
+
+    The object is searched for near the start area (``layout.object_start``, `expected_height_m`
+    above the table). The view's segmented points are appended to ``object_points``, the cloud of
+    the perception round (the tree forgets it when a pick attempt starts).
+    """
+
+    @dataclass(frozen=True)
+    class Config:
+        camera: str = "wrist"  # the cell camera to capture
+        detector: str = "oracle"  # the keypoint detector stage (kpam_bt.skills.perception_stage.DETECTORS)
+        expected_height_m: float = 0.05  # the object's expected centroid height above the start area
+
+    OUTPUT_PORTS = {
+        keys.KEYPOINTS_VIEW: PortInformation(KeypointEstimate, description="this view's keypoints (world frame, confidence)"),
+        keys.OBJECT_POINTS: PortInformation(
+            np.ndarray, description="(N, 3) [m] the object's segmented points, every view of this round"
+        ),
+    }
+    errors = frozenset({ErrorCode.NO_OBJECT})
+
+    def setup(self, **kwargs) -> None:
+        from kpam_bt.skills.perception_stage import make_detector
+
+        super().setup(**kwargs)
+        self.cell = self.resources.require("cell", self.name)
+        self.task = self.resources.require("task", self.name)
+        self.detector = make_detector(self.config.detector, self.resources, self.name, self.resources.extras.get("seed", 0))
+        start = self.cell.layout.object_start
+        self.expected_W = np.array([*start.center_xy, self.config.expected_height_m])
+        self.views = 0
+
+    def update(self) -> Status:
+        from kpam_bt.perception.segmentation import ObjectNotFoundError
+        from kpam_bt.skills.perception_stage import look, record_look
+
+        try:
+            view = look(self.cell, self.config.camera, self.detector, self.expected_W, self.task.scene.fixtures)
+        except ObjectNotFoundError as error:
+            return self.fail(ErrorCode.NO_OBJECT, str(error))
+        self.views += 1
+        record_look(self.resources.recorder, f"{self.config.camera}_view", self.task.category, view)
+        try:
+            earlier = self.get_last_output(keys.OBJECT_POINTS)
+        except NoDataAvailable:
+            earlier = np.empty((0, 3))
+        self._set_output(keys.KEYPOINTS_VIEW, view.keypoints)
+        self._set_output(keys.OBJECT_POINTS, np.vstack([earlier, view.points_W]))
+        confidences = ", ".join(f"{name} {c:.2f}" for name, c in view.keypoints.confidence_of().items())
+        self.feedback_message = f"view {self.views}: {len(view.points_W)} points; {confidences}"
+        return Status.SUCCESS

@@ -1,0 +1,82 @@
+"""PlanGrasp: ranked grasp candidates on the object's cloud, guided by its keypoints (kpam_bt.motion.grasp)."""
+
+from __future__ import annotations
+
+import numpy as np
+from py_trees.common import Status
+from py_trees.ports import PortInformation
+
+from kpam_bt.perception.keypoints import KeypointEstimate
+from kpam_bt.skills.base import Skill
+from kpam_bt.skills.codes import ErrorCode
+from kpam_bt.skills.solve_kpam import KPAM_SOLUTION_DOC
+from kpam_bt.trees import dataflow as keys
+
+
+class PlanGrasp(Skill):
+    """Plan grasps on the segmented cloud, best first, that the arm can reach and then place.
+
+    A candidate is kept when IK reaches its grasp and pregrasp poses and, applying the action,
+    its place, pre-place and retreat poses (kpam_bt.manipulation.carry.placeable). When no
+    candidate can be placed, those the arm can merely reach are handed on: re-perception may
+    correct the action, and the carry's recovery tries other kPAM solutions.
+    """
+
+    INPUT_PORTS = {
+        keys.KEYPOINTS: PortInformation(KeypointEstimate, description="the fused keypoints (which part to grasp)"),
+        keys.KPAM_SOLUTION: PortInformation(object, description=KPAM_SOLUTION_DOC),
+        keys.OBJECT_POINTS: PortInformation(np.ndarray, description="(N, 3) [m] the object's segmented points"),
+    }
+    OUTPUT_PORTS = {
+        keys.GRASP_CANDIDATES: PortInformation(tuple, description="kpam_bt.motion.grasp.Grasp candidates, best first"),
+    }
+    errors = frozenset({ErrorCode.NO_GRASP, ErrorCode.LOW_CONFIDENCE})
+
+    def setup(self, **kwargs) -> None:
+        from kpam_bt.kpam.problem import build_problem
+        from kpam_bt.world.layout import fixture_frames
+
+        super().setup(**kwargs)
+        self.task = self.resources.require("task", self.name)
+        self.cell = self.resources.require("cell", self.name)
+        self.toolbox = self.resources.require("toolbox", self.name)
+        self.problem = build_problem(self.task.kpam, fixture_frames(self.cell.layout))
+
+    def update(self) -> Status:
+        from kpam_bt.kpam.problem import approach_transform
+        from kpam_bt.manipulation.carry import placeable
+        from kpam_bt.manipulation.pick import reachable
+        from kpam_bt.motion.grasp import plan_grasps
+        from kpam_bt.motion.grasp_candidates import MUG_KEYPOINTS, SHOE_KEYPOINTS
+        from kpam_bt.world.robot import HOME_Q
+
+        estimate = self.get_input(keys.KEYPOINTS)
+        needed = MUG_KEYPOINTS if self.task.category == "mug" else SHOE_KEYPOINTS
+        unseen = [name for name in needed if name in estimate.names and estimate.confidence_of([name])[name] == 0.0]
+        if unseen:
+            return self.fail(ErrorCode.LOW_CONFIDENCE, f"the grasp planner needs {', '.join(unseen)}, which were not seen")
+        T_action = self.get_input(keys.KPAM_SOLUTION).T_action
+        T_approach = T_action if self.problem.approach_offset_W is None else approach_transform(self.problem, T_action)
+        points_W = self.get_input(keys.OBJECT_POINTS)
+        q_home = np.array(HOME_Q)  # where picks start from: IK seeded there picks the arm's usual branch
+        rng = np.random.default_rng(self.resources.extras.get("seed", 0))
+        config = self.toolbox.config.grasp_planner
+
+        def plan(test):
+            return plan_grasps(self.task.category, points_W, estimate.as_dict(), reachable=test, config=config, rng=rng)
+
+        grasps = plan(placeable(self.toolbox, q_home, T_action, T_approach))
+        placed = bool(grasps)
+        if not grasps:
+            grasps = plan(reachable(self.toolbox, q_home))
+        if not grasps:
+            return self.fail(ErrorCode.NO_GRASP, f"no reachable grasp on the {len(points_W)} points of the object")
+        self._set_output(keys.GRASP_CANDIDATES, tuple(grasps))
+        recorder = self.resources.recorder
+        if recorder is not None:
+            recorder.log_pose("grasp", grasps[0].X_WG)
+            recorder.log_pose("pregrasp", grasps[0].X_WGpregrasp)
+            recorder.log_scalar("grasp/candidates", len(grasps))
+        kind = "placeable" if placed else "reachable (none placeable)"
+        self.feedback_message = f"{len(grasps)} {kind} grasps, best {grasps[0].kind} score {grasps[0].score:.2f}"
+        return Status.SUCCESS

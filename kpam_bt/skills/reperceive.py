@@ -1,0 +1,144 @@
+"""RePerceive: show the held object to the fixed camera and correct the action for how it sits in the hand."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from py_trees.common import Status
+from py_trees.ports import PortInformation
+
+from kpam_bt.skills.codes import ErrorCode
+from kpam_bt.skills.grasp import ExecutedGrasp
+from kpam_bt.skills.motion_skill import MotionSkill
+from kpam_bt.skills.solve_kpam import KPAM_SOLUTION_DOC
+from kpam_bt.trees import dataflow as keys
+
+
+class RePerceive(MotionSkill):
+    """Carry the held object to the fixed camera's holding point, detect its keypoints there, re-solve kPAM.
+
+    The hand keeps its orientation up to a turn about the vertical that shows the keypoints'
+    side of the object (their centroid's offset from the object's centre) to the camera; other
+    turns (``yaw_offsets_deg``) are tried when that one is out of reach. The keypoints seen with
+    confidence >= ``threshold`` re-estimate how the object sits in the hand (a rigid fit when three
+    or more are seen; unseen ones are predicted from the grasp). kPAM is solved again for the
+    keypoints now, preferring the solution nearest the one planned before the grasp, and the
+    corrected action is expressed for the tool pose at the grasp: with the tool at X_WT1 now and
+    X_WT0 at the grasp, ``T_corrected = T_now X_WT1 X_WT0^-1``, so ``T_corrected X_WT0`` is the goal.
+    """
+
+    @dataclass(frozen=True)
+    class Config(MotionSkill.Config):
+        camera: str = "fixed"  # the camera that sees the holding point
+        detector: str = "oracle"  # the same detector stage as Perceive's
+        threshold: float = 0.5  # [1] keypoints seen at least this confidently are measured
+        yaw_offsets_deg: tuple[float, ...] = (0.0, 45.0, -45.0, 90.0, -90.0, 180.0)  # turns tried, from the facing one
+
+    INPUT_PORTS = {
+        keys.KPAM_SOLUTION: PortInformation(object, description="the action solved before the grasp: " + KPAM_SOLUTION_DOC),
+        keys.GRASP: PortInformation(ExecutedGrasp, description="the executed grasp and the held object"),
+    }
+    OUTPUT_PORTS = {keys.ACTION: PortInformation(object, description="the corrected action: " + KPAM_SOLUTION_DOC)}
+    errors = frozenset(
+        {
+            ErrorCode.GRASP_LOST,
+            ErrorCode.NO_OBJECT,
+            ErrorCode.UNREACHABLE,
+            ErrorCode.COLLISION,
+            ErrorCode.TIMEOUT,
+            ErrorCode.INFEASIBLE,
+        }
+    )
+
+    def setup(self, **kwargs: Any) -> None:
+        from kpam_bt.kpam.problem import build_problem
+        from kpam_bt.skills.perception_stage import make_detector
+        from kpam_bt.world.layout import fixture_frames
+
+        super().setup(**kwargs)
+        self.task = self.resources.require("task", self.name)
+        self.problem = build_problem(self.task.kpam, fixture_frames(self.cell.layout))
+        self.detector = make_detector(self.config.detector, self.resources, self.name, self.resources.extras.get("seed", 0))
+        self.holding_W = np.array(self.cell.layout.holding_point_W)
+
+    def start(self) -> Any:
+        from kpam_bt.manipulation.stages import tool_pose_now
+
+        self.grasp = self.get_input(keys.GRASP)
+        held = self.grasp.held
+        X_WT = tool_pose_now(self.toolbox)
+        X_WO = X_WT @ held.X_TO
+        center_W = X_WO[:3, :3] @ held.hull_O.mean(axis=0) + X_WO[:3, 3]
+        side_W = X_WO[:3, 3] - center_W  # O's origin is the keypoints' centroid
+        to_camera_W = self.cell.cameras[self.config.camera].X_WC()[:3, 3] - self.holding_W
+        facing_rad = np.arctan2(to_camera_W[1], to_camera_W[0]) - np.arctan2(side_W[1], side_W[0])
+        self.yaws_rad = iter(facing_rad + np.deg2rad(self.config.yaw_offsets_deg))
+        self.X_WT_start = X_WT
+        self.center_T = (held.X_TO @ np.append(held.hull_O.mean(axis=0), 1.0))[:3]
+        self.failures: list[str] = []
+        return self._next_motion()
+
+    def _next_motion(self) -> Any:
+        from kpam_bt.manipulation.carry import move_tool_to
+        from kpam_bt.transforms import make_X, rot_z
+
+        yaw = next(self.yaws_rad, None)
+        if yaw is None:
+            return self.fail(ErrorCode.UNREACHABLE, f"no hand turn reaches the holding point: {'; '.join(self.failures[-2:])}")
+        R_WT = rot_z(yaw) @ self.X_WT_start[:3, :3]
+        X_WT_goal = make_X(R_WT, self.holding_W - R_WT @ self.center_T)
+        recorder = self.resources.recorder
+        if recorder is not None:
+            recorder.log_pose("holding", X_WT_goal)
+        return move_tool_to(self.toolbox, self.cell, X_WT_goal, held=self.grasp.held)
+
+    def retry(self, failure: Any) -> Any:
+        if self.motion.steps_taken > 0 or failure.code not in (ErrorCode.UNREACHABLE, ErrorCode.COLLISION):
+            return None
+        self.failures.append(failure.reason or failure.code.name)
+        return self._next_motion()
+
+    def done(self) -> Status:
+        from kpam_bt.manipulation.held import HeldObjectError
+        from kpam_bt.manipulation.stages import tool_pose_now
+        from kpam_bt.perception.segmentation import ObjectNotFoundError
+        from kpam_bt.skills.perception_stage import look, record_look
+        from kpam_bt.skills.solve_kpam import solve_near
+        from kpam_bt.transforms import inv
+
+        try:
+            view = look(self.cell, self.config.camera, self.detector, self.holding_W, self.task.scene.fixtures)
+        except ObjectNotFoundError as error:
+            return self.fail(ErrorCode.NO_OBJECT, f"the object in the hand: {error}")
+        record_look(self.resources.recorder, f"{self.config.camera}_in_hand", self.task.category, view)
+        X_WT1, X_WT0 = tool_pose_now(self.toolbox), self.grasp.X_WT_grasp
+        held = self.grasp.held
+        measured = {
+            name: p_W
+            for name, p_W in view.keypoints.as_dict().items()
+            if view.keypoints.confidence_of([name])[name] >= self.config.threshold and name in held.keypoints_O
+        }
+        try:
+            keypoints_W = held.moved(measured, X_WT1).keypoints_W(X_WT1)
+            how = f"rigid fit to {len(measured)} keypoints"
+        except HeldObjectError:
+            keypoints_W = {**held.keypoints_W(X_WT1), **measured}
+            how = f"{len(measured)} keypoints measured, the rest predicted from the grasp"
+        planned = self.get_input(keys.KPAM_SOLUTION)
+        T_reference = planned.T_action @ X_WT0 @ inv(X_WT1)
+        solution = solve_near(self.problem, keypoints_W, T_reference[:3, :3])
+        if solution.status == "infeasible":
+            return self.fail(ErrorCode.INFEASIBLE, f"kPAM for the object in the hand: {solution.message}")
+        T_corrected = solution.T_action @ X_WT1 @ inv(X_WT0)
+        self._set_output(keys.ACTION, dataclasses.replace(solution, T_action=T_corrected))
+        shift_m = float(np.linalg.norm((T_corrected @ X_WT0)[:3, 3] - (planned.T_action @ X_WT0)[:3, 3]))
+        recorder = self.resources.recorder
+        if recorder is not None:
+            targets_W = {self.problem.keypoints[i]: p for i, p in zip(self.problem.target_index, self.problem.target_W)}
+            recorder.log_kpam(targets_W, solution.T_action, {name: keypoints_W[name] for name in self.problem.keypoints})
+            recorder.log_scalar("reperceive/goal_shift_m", shift_m)
+        self.feedback_message = f"{how}; the place goal moved {100 * shift_m:.1f} cm"
+        return Status.SUCCESS

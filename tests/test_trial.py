@@ -1,0 +1,82 @@
+"""`kpam-bt run` and the trial runner: bad input exits 2 with one line; whole trials end to end (slow).
+
+The end-to-end trials run the real trees in the simulator and are judged in physics; each one
+takes 10 to 30 s on one core.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from test_trees_mocks import clean_blackboard  # noqa: F401 - autouse
+
+from kpam_bt import registry
+from kpam_bt.cli import main
+from kpam_bt.eval.trial import run_trial
+
+RUN_KEYS = {"task", "seed", "tree", "object", "success", "failure_reason", "metrics", "timings", "recoveries"}
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["run", "mug_on_moon"], "task 'mug_on_moon' is neither a shipped task (mug_on_rack, mug_on_shelf, shoe_on_rack)"),
+        (["run", "mug_on_rack", "--tree", "mug_on_mars"], "unknown tree 'mug_on_mars'"),
+        (["run", "mug_on_rack", "--tree", "shoe_on_rack"], "tree 'shoe_on_rack' handles shoe tasks"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line_naming_it(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err
+
+
+def test_an_object_of_another_category_exits_2(tmp_path, capsys):
+    shoe = registry.load("category", "shoe").generate("test", 0, tmp_path)
+    assert main(["run", "mug_on_shelf", "--object", str(shoe)]) == 2
+    err = capsys.readouterr().err
+    assert "category: 'shoe' does not fit task 'mug_on_shelf', whose category is 'mug'" in err
+
+
+@pytest.mark.slow
+def test_run_json_and_the_recording_of_a_successful_trial(tmp_path, capsys):
+    from kpam_bt.viz.rrd import contents, verify
+
+    path = tmp_path / "trial.rrd"
+    assert main(["run", "mug_on_shelf", "--seed", "2", "--rerun", str(path), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert RUN_KEYS <= set(result)
+    assert result["success"] is True and result["failure_reason"] is None, result["failure_reason"]
+    assert result["object"] == "mug_test_0002" and result["tree"] == "mug_on_shelf"
+    assert result["metrics"]["bottom_center_error_m"] < 0.05 and result["timings"]["sim_time_s"] > 5.0
+    verify(path)
+    entities = contents(path)
+    expected = [
+        "world/robot/panda_hand", "world/objects/mug_test_0002", "world/cameras/wrist", "world/cameras/fixed/rgb",
+        "world/perception/wrist_view", "world/perception/fixed_in_hand", "world/kpam/targets", "world/kpam/T_action",
+        "world/plan/grasp", "world/plan/pregrasp", "world/plan/approach", "world/plan/grasp", "bt/status",
+        "metrics/kpam/cost",
+    ]
+    missing = [entity for entity in expected if entity not in entities]
+    assert not missing, f"missing {missing}; has {sorted(entities)}"
+    assert any(entity.startswith("world/plan/") and "LineStrips3D" in " ".join(entities[entity]) for entity in entities)
+    assert not list(tmp_path.glob(".*partial"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 4])
+def test_the_mug_on_shelf_tree_succeeds(seed):
+    result = run_trial("mug_on_shelf", seed)
+    assert result.success, (result.failure_reason, result.recoveries)
+    assert result.metrics["robot_contact"] == 0.0 and result.metrics["tilt_rad"] < 0.1
+
+
+@pytest.mark.slow
+def test_a_hidden_handle_triggers_the_viewpoint_recovery_and_the_trial_still_succeeds():
+    # Seen from home, mug 3's handle is behind its body (tests/test_skills.py measures it); the shelf
+    # task needs it too, for the grasp planner to keep the fingers off the handle.
+    result = run_trial("mug_on_shelf", 3)
+    fired = [(record["name"], record["code"]) for record in result.recoveries]
+    assert fired and fired[0] == ("next viewpoint", "LOW_CONFIDENCE")
+    assert result.success, (result.failure_reason, result.recoveries)
