@@ -11,8 +11,10 @@ from scipy.spatial.transform import Rotation
 from kpam_bt.kpam.preference import MinimalRotation, ResidualPreference
 from kpam_bt.kpam.problem import KeypointsError, approach_transform, build_problem
 from kpam_bt.kpam.sampling import mug_keypoints_O, random_keypoints_W, shoe_keypoints_O
+from kpam_bt.kpam import slsqp
+from kpam_bt.kpam.problem import keypoint_matrix
 from kpam_bt.kpam.slsqp import reference_problem, solve_slsqp
-from kpam_bt.kpam.solver import SolverSettings, initial_guess, solve_kpam, solve_problem
+from kpam_bt.kpam.solver import SolverSettings, _best_guess, _Model, initial_guess, solve_kpam, solve_problem
 from kpam_bt.kpam.spec import (
     AxisAlignment,
     AxisOrthogonal,
@@ -144,12 +146,8 @@ def test_moving_a_fixture_moves_the_target():
     np.testing.assert_allclose(transform_points(solution.T_action, keypoints["handle_center"]), expected, atol=1e-9)
 
 
-def test_every_constraint_kind_agrees_with_slsqp():
-    """A spec using every term kind, on random mugs: feasible, and the same optimum as SLSQP.
-
-    Several curved constraints active at once (a tolerance ball, axis cones) slow the
-    Gauss-Newton SQP to tens of iterations, so this test allows 200."""
-    full = spec(
+def every_kind_spec() -> KpamSpec:
+    return spec(
         costs=[PointToPoint("costs[0]", "bottom_center", (0.5, 0.0, 0.10), weight=2.0),
                PointToPlane("costs[1]", ("top_center", "handle_center"), (0.0, 1.0, 0.0), 0.02),
                AxisAlignment("costs[2]", ("bottom_center", "top_center"), (0.0, 0.6, 0.8), weight=0.5)],
@@ -160,6 +158,14 @@ def test_every_constraint_kind_agrees_with_slsqp():
                      AxisParallel("constraints[4]", ("bottom_center", "handle_center"), (0.0, 0.0, 1.0), 0.8),
                      AxisOrthogonal("constraints[5]", ("bottom_center", "top_center"), (1.0, 0.0, 0.0), 0.05)],
     )
+
+
+def test_every_constraint_kind_agrees_with_slsqp():
+    """A spec using every term kind, on random mugs: feasible, and the same optimum as SLSQP.
+
+    Several curved constraints active at once (a tolerance ball, axis cones) can slow the SQP to
+    tens of iterations, so this test allows 200."""
+    full = every_kind_spec()
     problem = build_problem(full)
     rng = np.random.default_rng(7)
     for _ in range(20):
@@ -287,3 +293,94 @@ def test_solution_reports_each_term():
     with pytest.raises(AttributeError):
         solution.status = "optimal"  # frozen
     assert replace(solution, status="x").status == "x"
+
+
+SPECS = {"mug_on_rack": lambda: load_task("mug_on_rack").kpam, "mug_on_shelf": lambda: load_task("mug_on_shelf").kpam,
+         "shoe_on_rack": lambda: load_task("shoe_on_rack").kpam, "every_kind": every_kind_spec}
+
+
+def central_differences(f, x: np.ndarray, step: float) -> np.ndarray:
+    """d f / d x (rows: f's entries) by central differences."""
+    columns = []
+    for i in range(len(x)):
+        dx = np.zeros(len(x))
+        dx[i] = step
+        columns.append((np.atleast_1d(f(x + dx)) - np.atleast_1d(f(x - dx))) / (2.0 * step))
+    return np.stack(columns, axis=-1)
+
+
+@pytest.mark.parametrize("name", SPECS)
+def test_slsqp_analytic_gradients_match_differences(name):
+    """The stronger benchmark baseline gets true gradients of its own formulas, at a point away from the start."""
+    task_spec = SPECS[name]()
+    rng = np.random.default_rng(15)
+    keypoints = random_keypoints_W(task_spec.category, rng)
+    reference = reference_problem(task_spec, keypoints)
+    T0 = initial_guess(build_problem(task_spec), keypoints)
+
+    def pose(x):
+        return slsqp._rotation(x[3:]) @ T0[:3, :3], T0[:3, 3] + x[:3]
+
+    def at(x):
+        return slsqp._Pose(*pose(x), slsqp._left_jacobian(x[3:]))
+
+    x = rng.normal(0.0, 0.3, 6)
+    np.testing.assert_allclose(reference.cost_gradient(at(x)),
+                               central_differences(lambda x: reference.cost(*pose(x)), x, 1e-6)[0], atol=1e-7)
+    for functions, jacobians in ((reference.equalities, reference.equality_jacobians),
+                                 (reference.inequalities, reference.inequality_jacobians)):
+        for f, J in zip(functions, jacobians):
+            np.testing.assert_allclose(J(at(x)), central_differences(lambda x: f(*pose(x)), x, 1e-6), atol=1e-7)
+    analytic = solve_slsqp(reference, T0, analytic=True)
+    ours = solve_problem(build_problem(task_spec), keypoints, settings=SolverSettings(max_iterations=200))
+    if analytic.success and analytic.max_violation <= 1e-6:
+        assert ours.cost <= analytic.cost + 1e-6
+
+
+@pytest.mark.parametrize("name", SPECS)
+def test_newton_curvature_matches_differences(name):
+    """The rows' second-order terms the SQP adds to Gauss-Newton: sum_k w_k d^2 f_k / d zeta^2."""
+    problem = build_problem(SPECS[name]())
+    rng = np.random.default_rng(16)
+    model = _Model(problem, keypoint_matrix(problem, random_keypoints_W(problem.spec.category, rng)))
+    e = model.evaluate(_best_guess(problem, model))
+    weights = rng.normal(size=len(problem.delta))
+
+    def phi(zeta):  # sum_k w_k f_k along the twist; the values of cost rows carry sqrt(weight)
+        return model.evaluate(model.twist(zeta, e)).E[:, 6] @ weights
+
+    step, basis = 1e-4, np.eye(6) * 1e-4
+    hessian = np.array([[(phi(basis[i] + basis[j]) - phi(basis[i] - basis[j]) - phi(basis[j] - basis[i])
+                          + phi(-basis[i] - basis[j])) / (4.0 * step**2) for j in range(6)] for i in range(6)])
+    np.testing.assert_allclose(model.curvature(e, weights), hessian, atol=1e-5 * np.abs(hessian).max())
+
+
+def test_results_depend_on_the_input_only():
+    """The problem's QP object is reused across solves, its preconditioner recomputed at each
+    solve's first QP: a solve repeated after others gives the same bits."""
+    problem = build_problem(load_task("shoe_on_rack").kpam)
+    rng = np.random.default_rng(17)
+    keypoints = [random_keypoints_W("shoe", rng) for _ in range(4)]
+    first = solve_problem(problem, keypoints[0])
+    for other in keypoints[1:]:
+        solve_problem(problem, other)
+    again = solve_problem(problem, keypoints[0])
+    fresh = solve_problem(build_problem(load_task("shoe_on_rack").kpam), keypoints[0])
+    assert first.iterations >= 1
+    np.testing.assert_array_equal(again.T_action, first.T_action)
+    np.testing.assert_array_equal(fresh.T_action, first.T_action)
+
+
+def test_the_mug_on_rack_fit_is_its_optimum():
+    """Point costs about one held point: the rigid fit holding the handle on the peg is the optimum
+    (orthogonal Procrustes), which the KKT check certifies without a QP; SLSQP from elsewhere agrees."""
+    task = load_task("mug_on_rack")
+    problem = build_problem(task.kpam)
+    rng = np.random.default_rng(18)
+    for _ in range(10):
+        keypoints = random_keypoints_W("mug", rng)
+        ours = solve_problem(problem, keypoints)
+        assert ours.status == "optimal" and ours.iterations == 0
+        reference = solve_slsqp(reference_problem(task.kpam, keypoints), np.eye(4), analytic=True)
+        if reference.success and reference.max_violation <= 1e-6:
+            assert ours.cost <= reference.cost + 1e-9

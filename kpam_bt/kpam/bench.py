@@ -1,12 +1,17 @@
 """`kpam-bt bench solver [--json] [--count N] [--seed S]`: our SQP against SLSQP (and Drake) on the same problems.
 
 Per shipped task, N random keypoint sets (`kpam_bt.kpam.sampling`); each is solved by our solver
-on a problem built once, then by SciPy SLSQP from the same start (its time includes building its
-reference problem and that start), then by Drake when pydrake is installed, so machine load hits
-all solvers alike. A solve succeeds when it reports success and violates no constraint by more
-than 1e-6. Costs are compared with the reference's own formulas. With --json the last line is
-{"tasks": {TASK: {"ours": {"median_ms", "p99_ms", "success_rate"}, "slsqp": {...},
-"drake": {...} or null, "speedup_vs_slsqp", "cost_gap_vs_slsqp"}}}; the gap is our cost minus
+on a problem built once, then by SciPy SLSQP from the same start twice: with SciPy's default
+finite-difference gradients (`slsqp`, the baseline `speedup_vs_slsqp` and `cost_gap_vs_slsqp`
+refer to) and with analytic gradients (`slsqp_analytic`, a stronger baseline); each SLSQP time
+includes building its reference problem and that start. Then by Drake when pydrake is installed.
+Solvers alternate problem by problem, so machine load hits all alike. A solve succeeds when it
+reports success and violates no constraint by more than 1e-6. Costs are compared with the
+reference's own formulas. With --json the last line is {"tasks": {TASK: {"ours": {"median_ms",
+"p99_ms", "success_rate"}, "slsqp": {...}, "drake": {...} or null, "speedup_vs_slsqp",
+"cost_gap_vs_slsqp"}}, "slsqp_gradients": ..., "details": {TASK: {"slsqp_analytic": {...},
+"speedup_vs_slsqp_analytic", "cost_gap_vs_slsqp_analytic", "max_cost_gap_vs_slsqp",
+"max_violation"}}}: the issue's keys per task, the rest beside them. A gap is our cost minus
 SLSQP's, averaged over problems both solved (negative: ours is lower).
 """
 
@@ -28,6 +33,9 @@ from kpam_bt.kpam.solver import initial_guess, solve_problem
 from kpam_bt.task import load_task, shipped_tasks
 
 DEFAULT_COUNT = 1000
+SLSQP_GRADIENTS = ("'slsqp' (and speedup_vs_slsqp, cost_gap_vs_slsqp): SciPy's default finite-difference "
+                   "gradients; 'slsqp_analytic' in details: given analytic gradients")
+_CONTRACT = ("ours", "slsqp", "drake", "speedup_vs_slsqp", "cost_gap_vs_slsqp")
 VIOLATION_TOL = 1e-6
 
 
@@ -67,56 +75,70 @@ def bench_task(name: str, count: int, seed: int) -> dict:
     problem = build_problem(task.kpam)
     rng = np.random.default_rng([seed, shipped_tasks().index(name)])
     solve_drake = _drake_solver()
-    ours, slsqp, drake = _Series(), _Series(), _Series()
+    ours, slsqp, analytic, drake = _Series(), _Series(), _Series(), _Series()
     worst_violation = 0.0
     for _ in range(count):
         keypoints = random_keypoints_W(task.category, rng)
         solution = solve_problem(problem, keypoints)
-        start_s = time.perf_counter()
-        start_T = initial_guess(problem, keypoints)
-        reference = reference_problem(task.kpam, keypoints)
-        result = solve_slsqp(reference, start_T)
-        slsqp_s = time.perf_counter() - start_s
+        for series, gradients in ((slsqp, False), (analytic, True)):
+            start_s = time.perf_counter()
+            start_T = initial_guess(problem, keypoints)
+            reference = reference_problem(task.kpam, keypoints)
+            result = solve_slsqp(reference, start_T, analytic=gradients)
+            series.add(time.perf_counter() - start_s, result.success and result.max_violation <= VIOLATION_TOL,
+                       result.cost)
         ours_cost = reference.cost(solution.T_action[:3, :3], solution.T_action[:3, 3])
         ours.add(solution.solve_time_s, solution.status == "optimal" and solution.max_violation <= VIOLATION_TOL,
                  ours_cost)
-        slsqp.add(slsqp_s, result.success and result.max_violation <= VIOLATION_TOL, result.cost)
         worst_violation = max(worst_violation, solution.max_violation)
         if solve_drake is not None:
             drake_result = solve_drake(task.kpam, keypoints, start_T)
             drake.add(drake_result.solve_time_s, drake_result.success and drake_result.max_violation <= VIOLATION_TOL,
                       drake_result.cost)
-    both = np.array(ours.ok) & np.array(slsqp.ok)
-    gaps = np.array(ours.costs)[both] - np.array(slsqp.costs)[both]
-    ours_summary, slsqp_summary = ours.summary(), slsqp.summary()
+    gaps, analytic_gaps = _gaps(ours, slsqp), _gaps(ours, analytic)
+    ours_summary, slsqp_summary, analytic_summary = ours.summary(), slsqp.summary(), analytic.summary()
     return {
         "ours": ours_summary,
         "slsqp": slsqp_summary,
         "drake": drake.summary() if solve_drake is not None else None,
         "speedup_vs_slsqp": slsqp_summary["median_ms"] / ours_summary["median_ms"],
         "cost_gap_vs_slsqp": float(gaps.mean()) if gaps.size else None,
-        # beyond the contract, for the table: the worst gap and our worst violation
-        "_max_cost_gap": float(gaps.max()) if gaps.size else None,
-        "_max_violation": worst_violation,
+        # beyond the issue's keys (reported under "details")
+        "slsqp_analytic": analytic_summary,
+        "speedup_vs_slsqp_analytic": analytic_summary["median_ms"] / ours_summary["median_ms"],
+        "cost_gap_vs_slsqp_analytic": float(analytic_gaps.mean()) if analytic_gaps.size else None,
+        "max_cost_gap_vs_slsqp": float(gaps.max()) if gaps.size else None,
+        "max_violation": worst_violation,
     }
+
+
+def _gaps(ours: _Series, reference: _Series) -> np.ndarray:
+    """Our cost minus the reference's, on the problems both solved."""
+    both = np.array(ours.ok) & np.array(reference.ok)
+    return np.array(ours.costs)[both] - np.array(reference.costs)[both]
 
 
 def _table(results: dict[str, dict], count: int) -> str:
     lines = [
-        f"kPAM solver benchmark: {count} random problems per task",
+        f"kPAM solver benchmark: {count} random problems per task (SLSQP: SciPy's finite-difference gradients; "
+        "SLSQP-analytic: given our analytic gradients)",
         "",
-        "| task | ours median / p99 [ms] | SLSQP median / p99 [ms] | Drake median / p99 [ms] | speedup vs SLSQP "
-        "| success ours / SLSQP | mean (max) cost gap vs SLSQP | our max violation |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | ours median / p99 [ms] | SLSQP median / p99 [ms] | SLSQP-analytic median / p99 [ms] "
+        "| Drake median / p99 [ms] | speedup vs SLSQP / SLSQP-analytic | success ours / SLSQP / SLSQP-analytic "
+        "| mean (max) cost gap vs SLSQP | our max violation |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
-        o, s, d = r["ours"], r["slsqp"], r["drake"]
+        o, s, a, d = r["ours"], r["slsqp"], r["slsqp_analytic"], r["drake"]
         drake_text = f"{d['median_ms']:.3f} / {d['p99_ms']:.3f}" if d else "not installed"
-        gap = "n/a" if r["cost_gap_vs_slsqp"] is None else f"{r['cost_gap_vs_slsqp']:.1e} ({r['_max_cost_gap']:.1e})"
+        gap = ("n/a" if r["cost_gap_vs_slsqp"] is None
+               else f"{r['cost_gap_vs_slsqp']:.1e} ({r['max_cost_gap_vs_slsqp']:.1e})")
         lines.append(
             f"| {name} | {o['median_ms']:.3f} / {o['p99_ms']:.3f} | {s['median_ms']:.2f} / {s['p99_ms']:.2f} "
-            f"| {drake_text} | {r['speedup_vs_slsqp']:.1f}x | {o['success_rate']:.1%} / {s['success_rate']:.1%} "
-            f"| {gap} | {r['_max_violation']:.1e} |"
+            f"| {a['median_ms']:.2f} / {a['p99_ms']:.2f} | {drake_text} "
+            f"| {r['speedup_vs_slsqp']:.1f}x / {r['speedup_vs_slsqp_analytic']:.1f}x "
+            f"| {o['success_rate']:.1%} / {s['success_rate']:.1%} / {a['success_rate']:.1%} "
+            f"| {gap} | {r['max_violation']:.1e} |"
         )
     return "\n".join(lines)
 
@@ -128,6 +150,7 @@ def main(args: argparse.Namespace) -> int:
     results = {name: bench_task(name, count, args.seed) for name in shipped_tasks()}
     print(_table(results, count))
     if args.json:
-        contract = {name: {k: v for k, v in r.items() if not k.startswith("_")} for name, r in results.items()}
-        print(json.dumps({"tasks": contract}))
+        contract = {name: {k: r[k] for k in _CONTRACT} for name, r in results.items()}
+        details = {name: {k: v for k, v in r.items() if k not in _CONTRACT} for name, r in results.items()}
+        print(json.dumps({"tasks": contract, "slsqp_gradients": SLSQP_GRADIENTS, "details": details}))
     return 0

@@ -5,7 +5,11 @@
 Each iteration linearises the problem at T in a left twist xi = (v, w) about a centre c (the
 keypoints held by point equalities, else all keypoints; T <- X_Wc exp6(xi) X_cW T), scaled to
 zeta = (v, size w) so every coordinate is metres of keypoint motion: the costs by Gauss-Newton
-(H = 2 J^T J, gradient 2 J^T r), the constraints to first order, and solves
+(H = 2 J^T J, gradient 2 J^T r) plus the second-order terms of the Lagrangian (each row's
+Hessian along the twist, weighted by 2 r for cost rows and by the last multipliers for
+constraints; `_Model.curvature`) when that sum is positive definite (else Gauss-Newton alone;
+the shoe's large residuals make Gauss-Newton converge only linearly), the constraints to first
+order, and solves
 
     min_zeta  1/2 zeta^T H zeta + grad^T zeta
     s.t.      g + G zeta = 0,  h + C zeta <= 0,  |zeta|_inf <= Delta
@@ -14,10 +18,13 @@ with proxsuite's dense solver: one QP object per problem, its preconditioner rec
 solve's first QP (so a result depends on its input only) and updated after. Each QP is
 warm-started with a primal-dual guess: the KKT solution (one small linear solve, `_kkt_guess`)
 with the previous QP's active set held, corrected by up to three active-set changes; proxsuite
-accepts a right guess without iterating and iterates from a wrong one. The same guess is the
-stopping test: when it satisfies every KKT condition of the QP it is that QP's solution, so an
-iterate whose QP step is below `step_tol` (or below `kkt_step_tol` with a Lagrangian gradient
-below `kkt_tol`) stops without calling proxsuite; `iterations` counts the QPs proxsuite solved.
+accepts a right guess without iterating and iterates from a wrong one. Every step the SQP takes
+is proxsuite's solution. The guess is also the stopping test: when it satisfies every KKT
+condition of the QP it is that QP's solution, so an iterate whose QP step is below `step_tol`
+(and changes the cost negligibly), or below `kkt_step_tol` with a Lagrangian gradient below
+`kkt_tol`, stops without calling proxsuite; after a small accepted step the last QP's
+multipliers may certify the new iterate the same way (`_stationary`). `iterations` counts the
+QPs proxsuite solved: 0 when the initial guess is already optimal.
 
 Steps are accepted by the ratio of actual to predicted decrease of the l1 merit
 f + rho (|g|_1 + |h|_+) (after a second-order correction when a step drifts off curved
@@ -29,7 +36,10 @@ that stay violated.
 
 Every row value and Jacobian entry is affine in the entries of T (`kpam_bt.kpam.problem`: f_k =
 n_k . (R x_k + delta_k t), d f_k / d w = (R (x_k - delta_k p_c)) x n_k with c = R p_c + t), so one
-matrix built per solve (`_Model.M`) turns T.ravel() into all of them in one product.
+matrix built per solve (`_Model.M`) turns T.ravel() into all of them in one product. The
+problems are tiny (6 unknowns, tens of rows), so a solve's time is the count of NumPy calls
+(microseconds each), not arithmetic: the code keeps that count low (one product per
+evaluation, LAPACK called directly, Python floats for 3-vectors).
 
 Initial guess: see `initial_guesses`. A secondary preference is minimised afterwards, only along
 the directions the spec leaves free (`_prefer`).
@@ -44,15 +54,19 @@ from dataclasses import dataclass
 
 import numpy as np
 import proxsuite
-from scipy.linalg.lapack import dgesdd, dgesv, dpotrf
+from scipy.linalg.lapack import dgesdd, dgesv, dpotrf, dsyevd
 
 from kpam_bt.kpam.preference import Preference, twist_about
 from kpam_bt.kpam.problem import KeypointsError, KpamProblem, build_problem, keypoint_matrix, minus_skew
-from kpam_bt.kpam.spec import KpamSpec
+from kpam_bt.kpam.spec import KpamSpec, PointToPoint
 
 _INF = 1e20
 _KKT_GUESS_TOL = 1e-11  # [normalised QP units]: slack and multiplier sign error a KKT guess may have
 _EYE4, _EYE6 = np.eye(4), np.eye(6)
+_NEGLIGIBLE = 1e-10  # a relative change of the merit not worth a step
+_CERTIFY_AFTER_STEP = 3e-5  # [m, rad]: after an accepted step this small, try `_stationary`
+_SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+_ROW = 11  # outputs per row of `_Model.M`: Jacobian (6), value, u / size (3), delta
 _BOX_ROWS = np.concatenate([np.eye(6), -np.eye(6)])  # zeta <= box, -zeta <= box
 
 
@@ -67,7 +81,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
 class SolverSettings:
     max_iterations: int = 60
     step_tol: float = 1e-7  # [m, rad]: stop when the step's largest component is below
-    kkt_tol: float = 1e-10  # [cost / rad]: stop when the Lagrangian's gradient is below (and feasible) ...
+    kkt_tol: float = 1e-8  # [cost / m or rad]: stop when the Lagrangian's gradient is below (and feasible) ...
     kkt_step_tol: float = 1e-6  # [m, rad] ... and the step too: an axis cost is quartic at its zero
     feasibility_tol: float = 1e-9  # [m or 1]: the violation a converged iterate may keep
     violation_tol: float = 1e-6  # [m or 1]: more than this after restoration -> infeasible
@@ -133,9 +147,11 @@ class _Compiled:
         self.sN = row_scale[:, None] * problem.normal_W
         self.sS = row_scale[:, None, None] * problem.minus_skew_normal_W
         self.sN_delta = self.sN * problem.delta[:, None]
-        self.constant = np.zeros((K, 7))
+        self.constant = np.zeros((K, _ROW))
         self.constant[:, :3] = self.sN_delta
         self.constant[:, 6] = -row_scale * problem.offset_W
+        self.constant[:, 10] = problem.delta
+        self.sN_T = np.ascontiguousarray(self.sN.T)
         self.unit_rows = np.flatnonzero(problem.unit)
         self.has_units = len(self.unit_rows) > 0
         self.cost_axis_rows = np.flatnonzero(problem.unit[:C])
@@ -145,37 +161,68 @@ class _Compiled:
         held = problem.select[self.eq][problem.delta[self.eq] == 1.0]
         pivot = np.abs(held).sum(axis=0) if len(held) else np.ones(problem.select.shape[1])
         self.point_weights = np.stack([pivot / pivot.sum(), np.full(len(pivot), 1.0 / len(pivot))])  # centre, mean
-        self.center = slice(7 * K, 7 * K + 3)
-        self.center_rows, self.center_axes = 7 * K + np.arange(3), np.arange(3)
-        self.center_template = np.zeros((3, 4, 4))
-        self.center_template[[0, 1, 2], [0, 1, 2], 3] = 1.0  # c = R p_c + t
-        value_rows = 7 * np.arange(K) + 6
-        self.values = slice(6, 7 * K, 7)
-        self.cost_values = slice(6, 7 * C, 7)
-        self.violation_source = np.concatenate([value_rows[self.eq], value_rows[self.eq], value_rows[self.ineq]])
-        self.violation_sign = np.concatenate([np.ones(Q), -np.ones(Q), np.ones(I)])[:, None]
-        self.violation = slice(7 * K + 3, 7 * K + 3 + 2 * Q + I)
-        self.n_out = 7 * K + 3 + 2 * Q + I
-        n_terms = len(problem.terms)
-        self.cost_to_term = np.zeros((n_terms, C))
-        self.cost_to_term[problem.cost_term, np.arange(C)] = 1.0
-        # the terms of the rows max(g, 0), max(-g, 0), max(h, 0) (linear, norm, absolute)
-        h_terms = np.concatenate([problem.eq_term, problem.eq_term, problem.ineq_term, problem.norm_term,
-                                  problem.abs_term])
-        self.violation_mask = (h_terms[None, :] == np.arange(n_terms)[:, None]).astype(float)
-        self.is_cost_term = [i < len(problem.spec.costs) for i in range(n_terms)]
+        select_centered = problem.select - problem.delta[:, None] * self.point_weights[0]
+        self.center_rows, self.center_axes = _ROW * K + np.arange(3), np.arange(3)
+        self.M_template = np.zeros((_ROW * K + 3, 4, 4))  # `_Model.M`'s constant entries
+        constant_rows = self.M_template[: _ROW * K].reshape(K, _ROW, 4, 4)
+        constant_rows[:, 6, :3, 3] = self.sN_delta
+        constant_rows[:, :, 3, 3] = self.constant
+        self.M_template[_ROW * K + np.arange(3), np.arange(3), 3] = 1.0  # c = R p_c + t
+        value_rows = _ROW * np.arange(K) + 6
+        self.cost_values = slice(6, _ROW * C, _ROW)
+        self.eq_values, self.ineq_values = value_rows[self.eq], value_rows[self.ineq]
+        self.constraint_values = slice(_ROW * C + 6, _ROW * (C + Q + I), _ROW)  # g, then the linear h
+        self.n_out = _ROW * K + 3
+        # Each row's term, for the report: cost rows, then g, linear h, norm and absolute h.
+        self.cost_term = problem.cost_term.tolist()
+        self.constraint_term = np.concatenate([problem.eq_term, problem.ineq_term, problem.norm_term,
+                                               problem.abs_term]).tolist()
+        self.is_cost_term = [i < len(problem.spec.costs) for i in range(len(problem.terms))]
+        self.no_multipliers = (np.zeros(Q), np.zeros(problem.n_in))  # read only
+        self.row_weights = np.zeros(K)  # scratch: `_sqp`'s weights of the rows' curvature
+        self.kkt = {}  # scratch: KKT matrices by size, their lower right block zero
         self.wheres = [term.where for term in problem.terms]
+        guess_rows = self._compile_guesses(problem)
+        # keypoint_map @ P: X (before unit rows are normalised), x - delta p_c, p_c, the keypoints' mean, then
+        # the initial guess's rows (`_compile_guesses`), in one product.
+        self.keypoint_map = np.concatenate([problem.select, select_centered, self.point_weights, guess_rows])
+
+    def _compile_guesses(self, problem: KpamProblem) -> np.ndarray:
+        """The constants of `initial_guesses`, and its rows on the keypoints (`_Model.guess_points`):
+        the rigid fit's cross-covariance (3 rows) and source point, and its target point; or the
+        point to translate, the rows of X holding each target axis and their targets."""
+        index, goals, weights = problem.target_index, problem.target_W, problem.target_weight
+        selection = np.eye(len(problem.keypoints))[index]  # (targets, keypoints)
+        self.fits = len(set(index.tolist())) >= 3
+        # Point costs about at most one held point: the fit is the optimum (orthogonal Procrustes).
+        spec = problem.spec
+        self.fit_is_optimum = self.fits and all(isinstance(t, PointToPoint) for t in spec.terms) and (
+            len(spec.constraints) == 0 or (len(spec.constraints) == 1 and spec.constraints[0].tolerance_m == 0.0))
+        if self.fits:
+            pinned = np.flatnonzero(problem.target_pinned)
+            source = selection[pinned[0]] if len(pinned) else weights @ selection
+            self.fit_target = goals[pinned[0]] if len(pinned) else weights @ goals
+            return np.vstack([((goals - self.fit_target) * weights[:, None]).T @ (selection - source), source])
+        rows = []
+        for start, end, t_W in problem.axis_targets:
+            pattern = np.zeros(len(problem.keypoints))
+            pattern[start], pattern[end] = -1.0, 1.0
+            rows.append(next(i for i in self.unit_rows if np.array_equal(problem.select[i], pattern)))
+        self.axis_rows, self.axis_goals = rows, [t_W for _, _, t_W in problem.axis_targets]
+        self.guess_goal = weights @ goals if len(index) else None  # None: keep the source in place
+        n_keypoints = len(problem.keypoints)
+        return (weights @ selection if len(index) else np.full(n_keypoints, 1.0 / n_keypoints))[None]
 
 
 class _Iterate:
-    """One T with its evaluation: `out` is M @ T.ravel() (see `_Compiled`), E its (K, 7) rows."""
+    """One T with its evaluation: `out` is M @ T.ravel() (see `_Compiled`), E its (K, _ROW) rows."""
 
     __slots__ = ("T", "out", "E", "c", "cost", "violation", "nonlinear", "_constraints")
 
     def __init__(self, T: np.ndarray, out: np.ndarray, K: int):
         self.T, self.out = T, out
-        self.E = out[: 7 * K].reshape(K, 7)
-        self.c = out[7 * K: 7 * K + 3]
+        self.E = out[: _ROW * K].reshape(K, _ROW)
+        self.c = out[_ROW * K: _ROW * K + 3]
         self._constraints = None
 
 
@@ -187,7 +234,9 @@ class _Model:
         if b is None:
             b = problem.workspace["compiled"] = _Compiled(problem)
         self.b, self.p, self.P = b, problem, P
-        X = problem.select @ P
+        points = b.keypoint_map @ P  # see `_Compiled.keypoint_map`
+        X, Xt, pivot_O, mean = points[: b.K], points[b.K: 2 * b.K], points[2 * b.K], points[2 * b.K + 1]
+        self.guess_points = points[2 * b.K + 2:]
         if b.has_units:
             axes = X[b.unit_rows]
             squares = (axes * axes) @ np.ones(3)
@@ -195,33 +244,30 @@ class _Model:
                 raise KeypointsError("keypoints: an axis of the spec joins two keypoints at the same position")
             X[b.unit_rows] = axes / np.sqrt(squares)[:, None]
         self.X = X
-        (pivot_O, mean), mean_square = b.point_weights @ P, float(np.vdot(P, P)) / len(P)
+        mean_square = float(np.vdot(P, P)) / len(P)
         # Jacobians are taken in the scaled twist zeta = xi / scale = (v, size w), size the keypoints'
         # RMS spread: every coordinate is metres of keypoint motion, which conditions the QP.
         self.size_m = max(math.sqrt(max(mean_square - float(mean @ mean), 0.0)), 0.01)
         self.scale = np.array([1.0, 1.0, 1.0, 1.0 / self.size_m, 1.0 / self.size_m, 1.0 / self.size_m])
         K = b.K
-        M = np.zeros((b.n_out, 4, 4))  # [output, a, j]: the coefficient of T[a, j]
-        rows = M[: 7 * K].reshape(K, 7, 4, 4)
-        self.Xt_hat = np.empty((K, 4))  # [(x - delta p_c) / size, delta]: for the second-order terms
-        self.Xt_hat[:, 3] = b.delta
-        np.multiply(X - b.delta[:, None] * pivot_O, 1.0 / self.size_m, out=self.Xt_hat[:, :3])
-        np.multiply(b.sS[:, :, :, None], self.Xt_hat[:, None, None, :3], out=rows[:, 3:6, :3, :3])
+        if b.has_units:
+            Xt[b.unit_rows] = X[b.unit_rows]
+        Xt *= 1.0 / self.size_m
+        M = b.M_template.copy()  # [output, a, j]: the coefficient of T[a, j]
+        rows = M[: _ROW * K].reshape(K, _ROW, 4, 4)
+        np.multiply(b.sS[:, :, :, None], Xt[:, None, None, :], out=rows[:, 3:6, :3, :3])
+        np.multiply(_EYE4[None, :3, :3, None], Xt[:, None, None, :], out=rows[:, 7:10, :3, :3])
         np.multiply(b.sN[:, :, None], X[:, None, :], out=rows[:, 6, :3, :3])
-        rows[:, 6, :3, 3] = b.sN_delta
-        rows[:, :, 3, 3] = b.constant
-        M[b.center] = b.center_template
         M[b.center_rows, b.center_axes, :3] = pivot_O
-        M = M.reshape(b.n_out, 16)
-        np.multiply(b.violation_sign, M[b.violation_source], out=M[b.violation])
-        self.M = M
+        self.M = M.reshape(b.n_out, 16)
 
     def evaluate(self, T: np.ndarray) -> _Iterate:
         b = self.b
         e = _Iterate(T, self.M @ T.ravel(), b.K)
         r = e.out[b.cost_values]
         e.cost = float(r @ r)
-        e.violation = sum(v for v in e.out[b.violation].tolist() if v > 0.0)
+        values = e.out[b.constraint_values].tolist()
+        e.violation = sum(map(abs, values[: b.Q])) + sum(v for v in values[b.Q:] if v > 0.0)
         if b.nonlinear:
             e.nonlinear = self._nonlinear(e.E)
             e.violation += sum(v for v in e.nonlinear[0].tolist() if v > 0.0)
@@ -234,10 +280,11 @@ class _Model:
         delta (v + 1/2 w x v), so n . (...) has the Hessian 1/2 (n u^T + u n^T) - (n . u) I in w
         and 1/2 delta [n]x between v and w (u = R (x - delta p_c)).
         """
-        W = (self.b.sN * weights[:, None]).T @ self.Xt_hat  # [sum w n (x - delta p)^T / size, sum w delta n]
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = (W[:, :3] @ e.T[:3, :3].T).tolist()  # sum w n u^T / size
+        # [sum w n u^T / size, sum w delta n] (the rows' scale is in sN)
+        (a00, a01, a02, m0), (a10, a11, a12, m1), (a20, a21, a22, m2) = (
+            (self.b.sN_T * weights) @ e.E[:, 7:]).tolist()
         k, q = 0.5 / self.size_m, 1.0 / self.size_m
-        m0, m1, m2 = (k * W[:, 3]).tolist()  # 1/2 [m]x / size between v and w
+        m0, m1, m2 = k * m0, k * m1, k * m2  # 1/2 [m]x / size between v and w
         trace = a00 + a11 + a22
         s01, s02, s12 = 0.5 * (a01 + a10), 0.5 * (a02 + a20), 0.5 * (a12 + a21)
         return np.array([
@@ -299,9 +346,9 @@ class _Model:
         """The merits of outputs `out` (n, outputs) of M."""
         b = self.b
         cost = (out[:, b.cost_values] ** 2).sum(axis=1)
-        violation = np.maximum(out[:, b.violation], 0.0).sum(axis=1)
+        violation = np.abs(out[:, b.eq_values]).sum(axis=1) + np.maximum(out[:, b.ineq_values], 0.0).sum(axis=1)
         if b.nonlinear:
-            violation += np.array([np.maximum(self._nonlinear(o[: 7 * b.K].reshape(b.K, 7))[0], 0.0).sum()
+            violation += np.array([np.maximum(self._nonlinear(o[: _ROW * b.K].reshape(b.K, _ROW))[0], 0.0).sum()
                                    for o in out])
         return cost + rho * violation
 
@@ -321,27 +368,30 @@ class _Model:
         return values, jacobian
 
 
-def _kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray,
-            pinned: int | None = None) -> tuple[np.ndarray, float, np.ndarray]:
-    """The T minimising sum w ||T s_i - t_i||^2 (Kabsch), or with T s_pinned = t_pinned held exactly;
-    how well the rotation is determined (second over first singular value of the weighted
-    cross-covariance, 0 when the points are collinear) and the targets' principal direction (the
-    axis a poorly determined fit rolls about).
-    """
-    if pinned is None:
-        s0, t0 = weights @ source, weights @ target  # weights sum to 1
-    else:
-        s0, t0 = source[pinned], target[pinned]
-    U, sigma, Vt, _ = dgesdd(((target - t0) * weights[:, None]).T @ (source - s0))
+def _rigid_fit(model: _Model) -> tuple[np.ndarray, float, np.ndarray]:
+    """The T minimising sum w ||T s_i - t_i||^2 over the point targets (Kabsch), with the first
+    exact point equality's keypoint held on its target when there is one; how well the rotation is
+    determined (second over first singular value of the weighted cross-covariance, 0 when the
+    points are collinear) and the targets' principal direction (the axis a poorly determined fit
+    rolls about)."""
+    U, sigma, Vt, _ = dgesdd(model.guess_points[:3])
     R = U @ Vt
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
     if r00 * (r11 * r22 - r12 * r21) - r01 * (r10 * r22 - r12 * r20) + r02 * (r10 * r21 - r11 * r20) < 0.0:
         U[:, 2] = -U[:, 2]  # a reflection: flip the weakest direction
         R = U @ Vt
-    T = _EYE4.copy()
-    T[:3, :3], T[:3, 3] = R, t0 - R @ s0
     sigma_0, sigma_1, _ = sigma.tolist()
-    return T, sigma_1 / max(sigma_0, 1e-300), U[:, 0]
+    return _transform(R, model.b.fit_target, model.guess_points[3]), sigma_1 / max(sigma_0, 1e-300), U[:, 0]
+
+
+def _transform(R: np.ndarray, goal: np.ndarray, source: np.ndarray) -> np.ndarray:
+    """The 4x4 [R, goal - R source]."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    (g0, g1, g2), (s0, s1, s2) = goal.tolist(), source.tolist()
+    return np.array([[r00, r01, r02, g0 - r00 * s0 - r01 * s1 - r02 * s2],
+                     [r10, r11, r12, g1 - r10 * s0 - r11 * s1 - r12 * s2],
+                     [r20, r21, r22, g2 - r20 * s0 - r21 * s1 - r22 * s2],
+                     [0.0, 0.0, 0.0, 1.0]])
 
 
 def _rotations_about(axis: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
@@ -372,35 +422,38 @@ _WELL_DETERMINED = 0.05  # singular value ratio above which a rigid fit fixes th
 
 
 def _roll_generators(line: np.ndarray, center: np.ndarray) -> np.ndarray:
-    """G1, G2 (2, 4, 4) with Roll(theta) = I + sin(theta) G1 + (1 - cos(theta)) G2 for the rotation
-    about the line through `center` along unit `line` (Rodrigues: G1 = [[K, -K c], [0, 0]], G2 = G1^2)."""
+    """I, G1, G2 (3, 4, 4) with Roll(theta) = I + sin(theta) G1 + (1 - cos(theta)) G2 for the rotation
+    about the line through `center` along unit `line` (Rodrigues: G1 = [[K, -K c], [0, 0]], G2 = G1^2,
+    K = [a]x and K^2 = a a^T - I)."""
     (a0, a1, a2), (c0, c1, c2) = line.tolist(), center.tolist()
-    G1 = np.array([[0.0, -a2, a1, a2 * c1 - a1 * c2], [a2, 0.0, -a0, a0 * c2 - a2 * c0],
-                   [-a1, a0, 0.0, a1 * c0 - a0 * c1], [0.0, 0.0, 0.0, 0.0]])
-    return np.stack([G1, G1 @ G1])
+    K2 = ((a0 * a0 - 1.0, a0 * a1, a0 * a2), (a0 * a1, a1 * a1 - 1.0, a1 * a2), (a0 * a2, a1 * a2, a2 * a2 - 1.0))
+    return np.array([
+        _EYE4,
+        [[0.0, -a2, a1, a2 * c1 - a1 * c2], [a2, 0.0, -a0, a0 * c2 - a2 * c0],
+         [-a1, a0, 0.0, a1 * c0 - a0 * c1], [0.0, 0.0, 0.0, 0.0]],
+        [[*row, -(row[0] * c0 + row[1] * c1 + row[2] * c2)] for row in K2] + [[0.0, 0.0, 0.0, 0.0]],
+    ])
 
 
 def _rolled(T: np.ndarray, line: np.ndarray, center: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
     """T rolled by each angle about the line through `center` along unit `line` (n, 4, 4)."""
-    G = _roll_generators(line, center)
-    return T + np.sin(angles_rad)[:, None, None] * (G[0] @ T) + (1.0 - np.cos(angles_rad))[:, None, None] * (G[1] @ T)
+    _, G1, G2 = _roll_generators(line, center)
+    return T + np.sin(angles_rad)[:, None, None] * (G1 @ T) + (1.0 - np.cos(angles_rad))[:, None, None] * (G2 @ T)
 
 
-def _candidates(problem: KpamProblem, P: np.ndarray) -> tuple[np.ndarray, tuple | None]:
+def _candidates(model: _Model) -> tuple[np.ndarray, tuple | None]:
     """`initial_guesses` but for the rolls of a poorly determined fit, which are left to the caller:
     then the fit alone and (fit, line, centre), else None."""
-    index, goals, weights = problem.target_index, problem.target_W, problem.target_weight
-    if len(set(index.tolist())) >= 3:
-        pinned = np.flatnonzero(problem.target_pinned)
-        pin = int(pinned[0]) if len(pinned) else None
-        T, determined, line = _kabsch(P[index], goals, weights, pin)
-        if determined >= _WELL_DETERMINED:
-            return T[None], None
-        return T[None], (T, line, weights @ goals if pin is None else goals[pin])
-    rotations = [_rotation_between((P[end] - P[start]) / np.linalg.norm(P[end] - P[start]), t_W)
-                 for start, end, t_W in problem.axis_targets]
-    rotations = np.array(rotations or _HALF_TURNS)
-    source, goal = (weights @ P[index], weights @ goals) if len(index) else (P.mean(axis=0), P.mean(axis=0))
+    b = model.b
+    if b.fits:
+        T, determined, line = _rigid_fit(model)
+        return T[None], (None if determined >= _WELL_DETERMINED else (T, line, b.fit_target))
+    source = model.guess_points[0]
+    goal = source if b.guess_goal is None else b.guess_goal
+    if len(b.axis_rows) == 1:
+        return _transform(_rotation_between(model.X[b.axis_rows[0]], b.axis_goals[0]), goal, source)[None], None
+    rotations = np.array([_rotation_between(model.X[row], t_W) for row, t_W in zip(b.axis_rows, b.axis_goals)]
+                         or _HALF_TURNS)
     guesses = np.zeros((len(rotations), 4, 4))
     guesses[:, :3, :3] = rotations
     guesses[:, :3, 3] = goal - rotations @ source
@@ -419,11 +472,13 @@ def initial_guesses(problem: KpamProblem, P: np.ndarray) -> np.ndarray:
     target axis, or the identity and the three half turns, translated to fit the point targets
     (or keeping the keypoints' centroid in place).
     """
-    guesses, roll = _candidates(problem, P)
+    guesses, roll = _candidates(_Model(problem, P))
     return guesses if roll is None else _rolled(*roll, _ROLL_ANGLES)
 
 
 _ROLL_BASIS = np.stack([np.ones_like(_ROLL_ANGLES), np.sin(_ROLL_ANGLES), 1.0 - np.cos(_ROLL_ANGLES)])
+_PAIRS = [(i, j) for i in range(3) for j in range(3)]
+_ROLL_PRODUCTS = np.stack([_ROLL_BASIS[i] * _ROLL_BASIS[j] for i, j in _PAIRS], axis=1)  # beta_i beta_j
 
 
 def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
@@ -433,19 +488,24 @@ def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
     angle, so three evaluations give all 72 merits; the best roll is then refined to the vertex of
     the parabola through its merit and its neighbours' when that is lower still.
     """
-    guesses, roll = _candidates(problem, model.P)
+    guesses, roll = _candidates(model)
     if roll is None:
         return guesses[0] if len(guesses) == 1 else guesses[int(np.argmin(model.merits(guesses, 1.0)))]
     T, line, center = roll
-    G = _roll_generators(line, center)
-    V = np.stack([T, G[0] @ T, G[1] @ T]).reshape(3, 16)  # T's coefficients of 1, sin, 1 - cos
+    b = model.b
+    V = (_roll_generators(line, center) @ T).reshape(3, 16)  # T's coefficients of 1, sin, 1 - cos
     coefficients = V @ model.M.T  # (3, outputs)
-    if model.b.nonlinear:
+    if b.nonlinear:
         merits = model.merit_rows(_ROLL_BASIS.T @ coefficients, 1.0)
-    else:  # the cost, a quadratic form in the basis, and the violation rows
-        cost_rows = coefficients[:, model.b.cost_values]
-        merits = ((_ROLL_BASIS.T @ (cost_rows @ cost_rows.T)) * _ROLL_BASIS.T).sum(axis=1) + np.maximum(
-            _ROLL_BASIS.T @ coefficients[:, model.b.violation], 0.0).sum(axis=1)
+        cost_form = None
+    else:  # the cost is the quadratic form beta^T Q beta in the basis beta
+        cost_rows = coefficients[:, b.cost_values]
+        cost_form = cost_rows @ cost_rows.T
+        merits = _ROLL_PRODUCTS @ cost_form.ravel()
+        if b.Q:
+            merits += np.abs(_ROLL_BASIS.T @ coefficients[:, b.eq_values]) @ np.ones(b.Q)
+        if b.I:
+            merits += np.maximum(_ROLL_BASIS.T @ coefficients[:, b.ineq_values], 0.0) @ np.ones(b.I)
     merit_list = merits.tolist()
     at = min(merit_list)
     best = merit_list.index(at)
@@ -455,7 +515,14 @@ def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
     if curvature > 0.0:
         angle = (best + 0.5 * (before - after) / curvature) * _ROLL_STEP_RAD
         refined = np.array([1.0, math.sin(angle), 1.0 - math.cos(angle)])
-        if model.merit_rows((refined @ coefficients)[None], 1.0)[0] < at:
+        if cost_form is None:
+            merit = model.merit_rows((refined @ coefficients)[None], 1.0)[0]
+        else:
+            beta = refined.tolist()
+            constraint_values = (refined @ coefficients[:, b.constraint_values]).tolist()
+            merit = (sum(q * beta[i] * beta[j] for (i, j), q in zip(_PAIRS, cost_form.ravel().tolist()))
+                     + sum(map(abs, constraint_values[: b.Q])) + sum(v for v in constraint_values[b.Q:] if v > 0.0))
+        if merit < at:
             basis = refined
     return (basis @ V).reshape(4, 4)
 
@@ -493,9 +560,11 @@ class _QP:
         self.zeros = (np.zeros(6), np.zeros(n_eq), np.zeros(n_in + 6))
         self.initialised = False
         self.fresh = True
+        self.damping = settings.damping * _EYE6  # the Levenberg-Marquardt term of the QP's Hessian
 
     def solve(self, H, grad, G, g, C, h, box,
-              guess: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+              guess: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The step, equality and inequality multipliers (trust-region rows last); None when the
         linearised constraints conflict. Starts from `guess` (x, y, z) when given, else from zero.
 
@@ -506,19 +575,17 @@ class _QP:
         self.lower[n_in:] = -box
         self.upper[:n_in], self.upper[n_in:] = -h, box
         A, b = (G, -g) if self.n_eq else (None, None)
-        for cold in (not self.initialised, True):
-            if cold:
+        for retry in (False, True):
+            if retry or not self.initialised:
                 self.qp.init(H, grad, A, b, self.C, self.lower, self.upper)
-                self.initialised, guess = True, None
+                self.initialised = True
             else:
                 self.qp.update(H, grad, A, b, self.C, self.lower, self.upper, update_preconditioner=self.fresh)
             self.fresh = False
-            self.qp.solve(*(guess or self.zeros))
+            self.qp.solve(*(self.zeros if retry or guess is None else guess))
             results = self.qp.results
-            if results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
-                return results.x.copy(), results.y.copy(), results.z.copy()
-            if cold:
-                return None
+            if results.info.status == _SOLVED:  # views into proxsuite's results, valid until its next solve
+                return results.x, results.y, results.z
         return None
 
 
@@ -530,28 +597,33 @@ def _workspace_qp(problem: KpamProblem, settings: SolverSettings) -> _QP:
 
 
 def _kkt_guess(H: np.ndarray, grad: np.ndarray, Jg: np.ndarray, g: np.ndarray, Jh: np.ndarray, h: np.ndarray,
-               box: np.ndarray, working: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+               box: np.ndarray, working: list[int], kkt_buffers: dict[int, np.ndarray]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The QP's solution (x, y, z in proxsuite's convention) if found by at most three active-set
     changes from `working`, else None.
 
     Inequality rows are Jh (n_in), then +I and -I (the trust region, z's last six entries taking
-    the difference of their multipliers). Each candidate solves the KKT system with the working
-    rows held as equalities; a negative multiplier leaves the set, else the most violated row
-    joins it, until the candidate meets every condition.
+    the difference of their multipliers). Each candidate solves the KKT system (in a buffer of
+    `kkt_buffers`, dgesv copying it) with the working rows held as equalities; a negative
+    multiplier leaves the set, else the most violated row joins it, until the candidate meets
+    every condition.
     """
     n_eq, n_in = len(g), len(h)
     box_list = box.tolist()
     working = list(working)
     for _ in range(4):
         if working:
-            A = np.concatenate([Jg, np.concatenate([Jh, _BOX_ROWS])[working]])
+            held_rows = Jh[working] if max(working) < n_in else np.concatenate([Jh, _BOX_ROWS])[working]
+            A = np.concatenate([Jg, held_rows]) if n_eq else held_rows
             bounds = (-h).tolist() + box_list + box_list
-            rhs = np.concatenate([-grad, -g, [bounds[i] for i in working]])
+            rhs = np.array([-v for v in grad.tolist() + g.tolist()] + [bounds[i] for i in working])
         else:
             A, rhs = Jg, -np.concatenate([grad, g])
         if len(A):
             m = len(A)
-            kkt = np.zeros((6 + m, 6 + m))
+            kkt = kkt_buffers.get(m)
+            if kkt is None:
+                kkt = kkt_buffers[m] = np.zeros((6 + m, 6 + m))
             kkt[:6, :6], kkt[:6, 6:], kkt[6:, :6] = H, A.T, A
             solution = _solve(kkt, rhs)
         else:
@@ -583,8 +655,9 @@ def _kkt_guess(H: np.ndarray, grad: np.ndarray, Jg: np.ndarray, g: np.ndarray, J
 def _working_set(z: np.ndarray, n_in: int) -> list[int]:
     """The rows of `_kkt_guess`'s inequality block that a QP's multipliers z hold active."""
     values = z.tolist()
-    return ([i for i in range(n_in) if values[i] > 0.0] + [n_in + i for i in range(6) if values[n_in + i] > 0.0]
-            + [n_in + 6 + i for i in range(6) if values[n_in + i] < 0.0])
+    return ([i for i in range(n_in) if values[i] > _KKT_GUESS_TOL]
+            + [n_in + i for i in range(6) if values[n_in + i] > _KKT_GUESS_TOL]
+            + [n_in + 6 + i for i in range(6) if values[n_in + i] < -_KKT_GUESS_TOL])
 
 
 def _restore(model: _Model, e: _Iterate, settings: SolverSettings) -> _Iterate:
@@ -625,12 +698,15 @@ def _second_order_correction(model: _Model, e: _Iterate) -> _Iterate:
 def _finish(model: _Model, e: _Iterate, status: str, iterations: int, start_s: float,
             settings: SolverSettings) -> KpamSolution:
     b = model.b
-    per_row = np.maximum(e.out[b.violation], 0.0)  # max(g, 0), max(-g, 0), max(h, 0) per row
+    values = [0.0] * len(b.wheres)  # each term's cost, or its largest violation
+    for term, r in zip(b.cost_term, e.out[b.cost_values].tolist()):
+        values[term] += r * r
+    constraint_values = e.out[b.constraint_values].tolist()
+    per_row = [abs(v) for v in constraint_values[: b.Q]] + constraint_values[b.Q:]
     if b.nonlinear:
-        per_row = np.concatenate([per_row, np.maximum(e.nonlinear[0], 0.0)])
-    r = e.out[b.cost_values]
-    # Each term's cost, or its largest violation (the masks of cost terms are zero).
-    values = (b.cost_to_term @ (r * r) + (b.violation_mask * per_row).max(axis=1, initial=0.0)).tolist()
+        per_row += e.nonlinear[0].tolist()
+    for term, v in zip(b.constraint_term, per_row):
+        values[term] = max(values[term], v)
     violations = [v for v, is_cost in zip(values, b.is_cost_term) if not is_cost]
     max_violation = max(violations, default=0.0)
     conflicting: tuple[str, ...] = ()
@@ -650,8 +726,13 @@ def _finish(model: _Model, e: _Iterate, status: str, iterations: int, start_s: f
     )
 
 
-def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings) -> tuple[_Iterate, str, int]:
+def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings,
+         at_fit: bool = False) -> tuple[_Iterate, str, int]:
     """The trust-region SQP from iterate `e`: the final iterate, its status and the QPs solved.
+
+    The QP's Hessian is the Lagrangian's (Gauss-Newton plus the rows' second-order terms) where
+    that is positive definite, else Gauss-Newton; Gauss-Newton alone for the first check of a
+    start that is the problem's closed-form optimum (`at_fit`; see `_Compiled.fit_is_optimum`).
 
     Everything is in the scaled twist zeta (see `_Model`); the QP's objective is also normalised
     so that its absolute tolerances mean the same near convergence (tiny gradients) as far from
@@ -662,23 +743,21 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings) -> tuple
     qp.fresh = True  # a preconditioner from this solve's data: a result depends on its input only
     b = model.b
     rho, radius, restored = 1.0, settings.trust_radius_m, False
-    box = np.empty(6)
     rotation_cap = settings.max_rotation_rad * model.size_m
-    damping = settings.damping * _EYE6
     scale = model.scale
     n_in = model.p.n_in
     working: list[int] = []
-    y, z = np.zeros(b.Q), np.zeros(n_in)  # the last QP's multipliers
-    row_weights = np.zeros(b.K)
+    y, z = b.no_multipliers  # the last QP's multipliers
+    row_weights = b.row_weights
     iteration = 0
     while True:
         Jg, g, Jh, h = model.constraints(e)
-        Jr_r = e.E[: b.C]
+        Jr_r = e.E[: b.C, :7]
         normal = Jr_r.T @ Jr_r  # [Jr r]^T [Jr r]: J^T J, J^T r (and r^T r)
-        H = 2.0 * normal[:6, :6] + damping
+        H = 2.0 * normal[:6, :6] + qp.damping
         if b.has_norm:  # the norm constraints' curvature, weighted by their last multipliers
             H += np.einsum("g,gab->ab", np.maximum(z[b.I: b.I + model.p.n_norm], 0.0), e.nonlinear[2])
-        if True:
+        if iteration or not at_fit:
             # The Lagrangian's second-order terms: each cost residual's times 2 r, each
             # constraint's times its last multiplier; kept when the sum stays positive definite.
             row_weights[: b.C] = 2.0 * Jr_r[:, 6]
@@ -690,12 +769,13 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings) -> tuple
             if dpotrf(H_newton)[1] == 0:
                 H = H_newton
         grad = 2.0 * normal[:6, 6]
-        box[:3], box[3:] = radius, min(radius, rotation_cap)
+        rotation_box = min(radius, rotation_cap)
+        box = np.array([radius, radius, radius, rotation_box, rotation_box, rotation_box])
         feasible = e.violation <= settings.feasibility_tol
         normaliser = 1.0 / max(H.ravel()[::7].tolist())  # the largest |entry| of a positive definite matrix
         H_n, grad_n = normaliser * H, normaliser * grad
-        guess = _kkt_guess(H_n, grad_n, Jg, g, Jh, h, box, working)
-        if guess is not None and feasible and _converged(guess, normaliser, grad, Jg, Jh, scale, settings):
+        guess = _kkt_guess(H_n, grad_n, Jg, g, Jh, h, box, working, b.kkt)
+        if guess is not None and feasible and _converged(guess, normaliser, grad, Jg, Jh, scale, e.cost, settings):
             return e, "optimal", iteration
         if iteration == settings.max_iterations:
             return e, "max_iterations", iteration
@@ -706,7 +786,7 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings) -> tuple
                 return e, "max_iterations", iteration
             e, restored = _restore(model, e, settings), True
             continue
-        if feasible and _converged(result, normaliser, grad, Jg, Jh, scale, settings):
+        if feasible and _converged(result, normaliser, grad, Jg, Jh, scale, e.cost, settings):
             return e, "optimal", iteration
         zeta, y, z = result
         working = _working_set(z, n_in)
@@ -716,7 +796,7 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings) -> tuple
         # The QP meets the linearised constraints, so the model's violation after the step is zero.
         predicted = -(grad @ zeta + 0.5 * (zeta @ H @ zeta)) + rho * e.violation
         merit = e.cost + rho * e.violation
-        if predicted <= 1e-10 * merit + 1e-20:  # a relative decrease the optimum is not worth
+        if predicted <= _NEGLIGIBLE * merit + 1e-20:  # a relative decrease the optimum is not worth
             if feasible:
                 return e, "optimal", iteration
             predicted = 1e-300
@@ -735,23 +815,47 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings) -> tuple
             radius = min(2.0 * radius, settings.max_trust_radius_m)
         if ratio > 1e-4:
             e = trial
-            if step <= settings.step_tol and e.violation <= settings.feasibility_tol:
+            if e.violation <= settings.feasibility_tol and (
+                    (step <= settings.step_tol and predicted <= _NEGLIGIBLE * merit + 1e-20)
+                    or (step <= _CERTIFY_AFTER_STEP and _stationary(model, e, y, z, H, settings))):
                 return e, "optimal", iteration
 
 
 def _converged(qp_solution: tuple[np.ndarray, np.ndarray, np.ndarray], normaliser: float, grad: np.ndarray,
-               Jg: np.ndarray, Jh: np.ndarray, scale: np.ndarray, settings: SolverSettings) -> bool:
+               Jg: np.ndarray, Jh: np.ndarray, scale: np.ndarray, cost: float, settings: SolverSettings) -> bool:
     """Whether a QP solution (normalised multipliers, trust-region entries of z ignored) stops the
-    SQP at a feasible iterate: its step is below `step_tol`, or below `kkt_step_tol` with the
-    Lagrangian's gradient below `kkt_tol`."""
+    SQP at a feasible iterate: its step is below `step_tol` and changes the cost by a negligible
+    fraction (a tiny step along a steep gradient still pays, e.g. onto an active constraint), or
+    it is below `kkt_step_tol` with the Lagrangian's gradient below `kkt_tol`."""
     zeta, y, z = qp_solution
     step = max(map(abs, (zeta * scale).tolist()))
-    if step <= settings.step_tol:
+    if step <= settings.step_tol and abs(float(grad @ zeta)) <= _NEGLIGIBLE * cost + 1e-20:
         return True
     if step > settings.kkt_step_tol:
         return False
     lagrangian = grad + (Jg.T @ y + Jh.T @ z[: len(Jh)]) / normaliser
     return max(map(abs, (lagrangian * scale).tolist())) <= settings.kkt_tol
+
+
+def _stationary(model: _Model, e: _Iterate, y: np.ndarray, z: np.ndarray, H: np.ndarray,
+                settings: SolverSettings) -> bool:
+    """Whether the last QP's multipliers y, z certify the feasible iterate e that its step reached,
+    as the next QP would: the Lagrangian's gradient below `kkt_tol`, z >= 0 and nonzero only on
+    active inequalities, and the next step (at most |gradient| / lambda_min(H) in zeta, H the last
+    QP's Hessian) below `kkt_step_tol`. After a Newton step the gradient is second-order in the
+    step, so this saves the QP that would only confirm a zero step."""
+    Jg, _, Jh, h = model.constraints(e)
+    Jr_r = e.E[: model.b.C, :7]
+    lagrangian = 2.0 * (Jr_r[:, :6].T @ Jr_r[:, 6]) + Jg.T @ y + Jh.T @ z
+    values = lagrangian.tolist()
+    if max(abs(v * s) for v, s in zip(values, model.scale.tolist())) > settings.kkt_tol:
+        return False
+    if not all(zi >= -_KKT_GUESS_TOL and (zi <= _KKT_GUESS_TOL or hi >= -settings.feasibility_tol)
+               for zi, hi in zip(z.tolist(), h.tolist())):
+        return False
+    lowest = float(dsyevd(H, compute_v=0)[0][0])
+    next_step = math.sqrt(sum(v * v for v in values)) / lowest * max(model.scale.tolist()) if lowest > 0.0 else _INF
+    return next_step <= settings.kkt_step_tol
 
 
 def _prefer(model: _Model, e: _Iterate, preference: Preference, settings: SolverSettings) -> tuple[_Iterate, int]:
@@ -809,7 +913,7 @@ def solve_problem(
     model = _Model(problem, keypoint_matrix(problem, keypoints_W))
     T = np.array(initial_T, float) if initial_T is not None else _best_guess(problem, model)
     e, status, iterations = _sqp(model, model.evaluate(np.ascontiguousarray(T)), _workspace_qp(problem, settings),
-                                 settings)
+                                 settings, at_fit=initial_T is None and model.b.fit_is_optimum)
     if preference is not None and status == "optimal":
         e, more = _prefer(model, e, preference, settings)
         iterations += more
