@@ -5,7 +5,7 @@
   and the grasp is watched (GRASP_LOST).
 - `place_along`: the straight line from the pre-place pose to the place pose (the paper's
   T_approach -> T_action), the held object allowed to touch the target fixture.
-- `release`: open the gripper, handing over to the next motion as soon as the fingers are clear.
+- `release`: open the gripper and let the released object settle.
 - `retreat`: a straight line of the tool, e.g. back along its approach axis after release.
 - `placeable`: the grasp planner's filter that also asks that the place, pre-place and retreat
   poses a grasp would lead to are reachable (a grasp is only worth making if it can be placed).
@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from kpam_bt.manipulation.held import HeldObject
-from kpam_bt.manipulation.motion import MotionSequence, PlanningError
+from kpam_bt.manipulation.motion import MotionSequence, PlanningError, Wait
 from kpam_bt.manipulation.pick import HAND_LINKS
 from kpam_bt.manipulation.stages import check_held, free_motion, ik_or_raise, line_motion, open_gripper, tool_pose_now
 from kpam_bt.manipulation.toolbox import Toolbox
@@ -30,8 +30,9 @@ from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.world.cell import Cell
 from kpam_bt.world.layout import FIXTURE_NAMES
 
-RELEASE_CLEARANCE_M = 0.008  # release is done once each finger is this far off the object ...
-RELEASE_FORCE_N = 20.0  # ... and the fingers go on opening, with this force, to the release width
+RELEASE_CLEARANCE_M = 0.02  # by default the fingers open this much wider than the held object on each side
+RELEASE_FORCE_N = 70.0  # per finger, the Panda hand's continuous force: a wall the pads pinched (or sank into) lets go
+RELEASE_SETTLE_S = 0.6  # after opening, the released object settles (a mug turning on its peg) before the retreat
 
 
 def _fixtures(cell: Cell) -> tuple[str, ...]:
@@ -95,29 +96,43 @@ def place_along(
 
 
 def preplace_configuration(
-    toolbox: Toolbox, X_WT_preplace: np.ndarray, X_WT_place: np.ndarray, q_seed: np.ndarray
+    toolbox: Toolbox, X_WT_preplace: np.ndarray, X_WT_place: np.ndarray, q_seeds: Sequence[np.ndarray]
 ) -> np.ndarray:
-    """A configuration at the pre-place pose from which the arm can follow the place line: IK at the
-    place pose (nearest q_seed), walked back along the line. PlanningError UNREACHABLE otherwise."""
-    q_place = ik_or_raise(toolbox, X_WT_place, "place", q_seed)
-    try:
-        return plan_cartesian_line(X_WT_place, X_WT_preplace, q_place, TOOL_FRAME, toolbox.config.planner.cartesian).q[-1]
-    except CartesianPathError as error:
-        raise PlanningError(ErrorCode.UNREACHABLE, f"pre-place: {error}") from error
+    """A configuration at the pre-place pose from which the arm can follow the place line: the IK
+    solution nearest the first of q_seeds that leads along the line (`placeable` checks the same
+    with its seed). PlanningError UNREACHABLE when none does."""
+    failure = "no IK solution"
+    for q_seed in q_seeds:
+        result = solve_ik(X_WT_preplace, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik)
+        if not result.success:
+            continue
+        try:
+            plan_cartesian_line(X_WT_preplace, X_WT_place, result.q, TOOL_FRAME, toolbox.config.planner.cartesian)
+        except CartesianPathError as error:
+            failure = str(error)
+            continue
+        return result.q
+    raise PlanningError(ErrorCode.UNREACHABLE, f"pre-place: {failure}")
 
 
-def release(toolbox: Toolbox, cell: Cell, width_m: float = 0.08) -> MotionSequence:
-    """Open the gripper to width_m; done as soon as each finger is RELEASE_CLEARANCE_M off the object.
+def release(
+    toolbox: Toolbox, cell: Cell, width_m: float | None = None, settle_s: float = RELEASE_SETTLE_S
+) -> MotionSequence:
+    """Open the gripper to width_m (default: RELEASE_CLEARANCE_M wider than it holds now, each
+    side), then let the released object settle for settle_s.
 
-    The fingers go on opening while the next motion (the retreat) starts: a released object that
-    swings or settles (a mug turning on its peg) has no time to close on a finger still inside it.
+    The wider the fingers open, the more room a released object has to settle (a mug hung on a peg
+    slides down it and turns about it); backing off while it still moves drags it along.
     """
 
     def open_hand():
-        clear_at_m = min(toolbox.gripper.width_m() + 2 * RELEASE_CLEARANCE_M, width_m)
-        return open_gripper(toolbox, width_m, RELEASE_FORCE_N, done_at_width_m=clear_at_m)
+        width = toolbox.gripper.width_m() + 2 * RELEASE_CLEARANCE_M if width_m is None else width_m
+        return open_gripper(toolbox, width, RELEASE_FORCE_N)
 
-    return MotionSequence("release", (("open", open_hand),))
+    return MotionSequence(
+        "release",
+        (("open", open_hand), ("settle", lambda: Wait(cell.client, int(round(settle_s / cell.time_step_s))))),
+    )
 
 
 def retreat(
@@ -141,13 +156,13 @@ def placeable(
     q_seed: np.ndarray,
     T_action: np.ndarray,
     T_approach: np.ndarray,
-    retreats_W: Sequence[np.ndarray] = (),
+    retreats_W: Callable[[np.ndarray], Sequence[np.ndarray]] = lambda X_WT_place: (),
 ) -> Callable[[np.ndarray], bool]:
     """The grasp planner's filter for a pick that is to be placed: IK (seeded at q_seed) reaches the
     grasp X_WG and the pre-place pose T_approach X_WG, and the arm can follow the straight lines from
-    there to the place pose T_action X_WG and on by each displacement of `retreats_W` (world
-    vectors [m]) -- the lines `place_along` and `retreat` will move along -- without the arm
-    touching the cell."""
+    there to the place pose T_action X_WG and on by each displacement `retreats_W(X_WT_place)`
+    gives (world vectors [m]) -- the lines `place_along` and `retreat` will move along -- with the arm clear of
+    the cell at the ends of those lines."""
     cartesian = toolbox.config.planner.cartesian
     _ignore_object = (Allowance("object"),)  # it will be in the hand, not where it stands now
 
@@ -159,17 +174,18 @@ def placeable(
         if q is None:
             return False
         goals = [T_action @ X_WG]
-        for displacement_W in retreats_W:
+        for displacement_W in retreats_W(goals[0]):
             goals.append(goals[-1].copy())
             goals[-1][:3, 3] += displacement_W
-        path = [q[None, :]]
+        configurations = [q]
         try:
             for X_WT_next in goals:
-                path.append(plan_cartesian_line(X_WT, X_WT_next, path[-1][-1], TOOL_FRAME, cartesian).q[1:])
+                configurations.append(plan_cartesian_line(X_WT, X_WT_next, configurations[-1], TOOL_FRAME, cartesian).q[-1])
                 X_WT = X_WT_next
         except CartesianPathError:
             return False
-        # The arm alone (the object's proxy is not known before the grasp) must clear the cell.
-        return toolbox.checker.check(np.concatenate(path), allowances=_ignore_object).collision_free
+        # The arm alone (the object's proxy is not known before the grasp) must clear the cell at
+        # the ends of those lines.
+        return all(toolbox.checker.check(q[None, :], allowances=_ignore_object).collision_free for q in configurations)
 
     return test

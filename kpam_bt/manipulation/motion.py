@@ -212,18 +212,10 @@ class ExecutionMotion(Motion):
 
 
 class GripperMotion(Motion):
-    """Opening or closing the hand: `start(gripper)` commands it, then the fingers run until they stop,
-    or until `done_early(gripper)` says the motion has done its job (the fingers keep going to
-    their commanded width while the next motion runs)."""
+    """Opening or closing the hand: `start(gripper)` commands it, then the fingers run until they stop."""
 
-    def __init__(
-        self,
-        gripper: Gripper,
-        start: Callable[[Gripper], None],
-        done_early: Callable[[Gripper], bool] | None = None,
-    ):
+    def __init__(self, gripper: Gripper, start: Callable[[Gripper], None]):
         self.gripper = gripper
-        self.done_early = done_early
         start(gripper)
         self._status = RUNNING
 
@@ -234,16 +226,7 @@ class GripperMotion(Motion):
     def advance(self, max_steps: int) -> MotionStatus:
         if self._status.finished:
             return self._status
-        if self.done_early is None:
-            status = self.gripper.advance(max_steps)
-        else:
-            for _ in range(max_steps):
-                status = self.gripper.advance(1)
-                if self.done_early(self.gripper):
-                    self._status = DONE
-                    return self._status
-                if status.state is not ExecutionState.RUNNING:
-                    break
+        status = self.gripper.advance(max_steps)
         if status.state is ExecutionState.DONE:
             self._status = DONE
         elif status.state is ExecutionState.FAILED:
@@ -255,6 +238,38 @@ class GripperMotion(Motion):
             self.gripper.robot.command_gripper(self.gripper.width_m())
             self._status = MotionStatus(MotionState.STOPPED, None, "stopped")
         return self._status
+
+
+class Wait(Motion):
+    """Let the cell run for `steps` simulation steps (a released object settles), commanding nothing."""
+
+    def __init__(self, client: int, steps: int):
+        self.client = client
+        self.steps = steps
+        self._taken = 0
+        self._stopped = False
+
+    @property
+    def steps_taken(self) -> int:
+        return self._taken
+
+    def advance(self, max_steps: int) -> MotionStatus:
+        import pybullet as p
+
+        if not self._stopped:
+            for _ in range(min(max_steps, self.steps - self._taken)):
+                p.stepSimulation(physicsClientId=self.client)
+                self._taken += 1
+        return self._current()
+
+    def stop(self) -> MotionStatus:
+        self._stopped = self._stopped or self._taken < self.steps
+        return self._current()
+
+    def _current(self) -> MotionStatus:
+        if self._stopped:
+            return MotionStatus(MotionState.STOPPED, None, "stopped")
+        return DONE if self._taken >= self.steps else RUNNING
 
 
 class Check(Motion):

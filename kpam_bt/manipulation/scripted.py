@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from kpam_bt import registry
 from kpam_bt.eval.judges import Verdict, judge_mug_on_rack, judge_mug_on_shelf, judge_shoe_on_rack
@@ -52,12 +53,18 @@ from kpam_bt.world.cell import Cell
 from kpam_bt.world.layout import fixture_frames
 from kpam_bt.world.objects.asset import ObjectAsset, load_asset
 from kpam_bt.world.objects.cache import cache_dir
-from kpam_bt.world.robot import HOME_Q
+from kpam_bt.world.objects.instance import instance_name
+from kpam_bt.world.robot import FINGER_MAX_OPENING_M, HOME_Q
 
 PERCEPTION_MODES = ("ground_truth_keypoints",)
-# The axis a category's grasps pinch a wall along (a mug's rim, a shoe's heel counter): after the
-# release the fingers slide out along it, parallel to the wall, whatever the grasp's tilt.
-EXIT_AXES: dict[str, tuple[str, str]] = {"mug": ("bottom_center", "top_center"), "shoe": ("heel_bottom", "heel_top")}
+# The axis a category's grasps pinch a wall along (a mug's rim): after the release the fingers
+# slide out along it, parallel to the wall, whatever the grasp's tilt. Other categories back off
+# along the tool's approach axis.
+EXIT_AXES: dict[str, tuple[str, str]] = {"mug": ("bottom_center", "top_center")}
+# How far to open on release: a mug's rim pinch has the whole inside of the mug for the inner
+# finger, so the hand opens fully and leaves the mug room to settle on its peg; a finger inside a
+# shoe opened fully would slide under the upper and lift it on retreat (`release`'s default then).
+FULL_RELEASE_CATEGORIES = ("mug",)
 REGULAR_ONLY_TASKS = ("mug_on_rack",)
 
 
@@ -67,7 +74,7 @@ class ScriptedConfig:
     wrist_camera: CameraConfig = field(default_factory=lambda: CameraConfig(intrinsics=CameraIntrinsics.from_fov(320, 240, 42.5)))
     max_grasp_attempts: int = 3
     lift_m: float = 0.12
-    retreat_m: float = 0.06  # out along the category's exit axis, enough for the fingers to clear the object
+    retreat_m: float = 0.06  # out along the exit axis (EXIT_AXES) or the approach axis: the fingers clear the object
     retreat_up_m: float = 0.06  # then straight up
     motion_max_steps: int = 20 * 240  # per primitive: 20 s of simulated time
     grasp_cloud_height_m: float = 0.04  # where the object is expected: this far above the start area's centre
@@ -95,15 +102,18 @@ class _StageFailed(Exception):
 
 
 def acceptance_instance(task: Task, seed: int, out_dir: Path) -> Path:
-    """The seed's test-split instance directory: instance `seed`, or the seed-th regular mug for the rack."""
+    """The seed's test-split instance directory: instance `seed`, or the seed-th regular mug for the
+    rack (read from the instances' tags; instances already in out_dir are reused)."""
     category = registry.load("category", task.category)
     if task.name not in REGULAR_ONLY_TASKS:
         return category.generate("test", seed, out_dir)
     found, index = -1, -1
     while found < seed:
         index += 1
-        directory = category.generate("test", index, out_dir)
-        found += "regular" in load_asset(directory).tags
+        directory = out_dir / instance_name(task.category, "test", index)
+        if not (directory / "object.yaml").is_file():
+            directory = category.generate("test", index, out_dir)
+        found += "regular" in (yaml.safe_load((directory / "object.yaml").read_text()).get("tags") or [])
     return directory
 
 
@@ -238,24 +248,36 @@ class _Trial:
             except PlanningError as error:
                 raise _StageFailed("kpam", error.code, str(error)) from error
             try:
-                q_preplace = preplace_configuration(toolbox, goal.X_WT_preplace, goal.X_WT_place, cell.robot.q())
+                q_preplace = preplace_configuration(toolbox, goal.X_WT_preplace, goal.X_WT_place, (q_home, cell.robot.q()))
             except PlanningError as error:
                 raise _StageFailed("carry", error.code, str(error)) from error
             self.run("carry", move_tool_to(toolbox, cell, goal.X_WT_preplace, held=held, q_seed=q_preplace))
             self.run("place", place_along(toolbox, cell, goal.X_WT_preplace, goal.X_WT_place, held=held))
             self.place_error_m = _keypoint_error_m(ground_truth_keypoints(cell), goal.T_action, held.keypoints_W(X_WT_now))
-            self.run("release", release(toolbox, cell))
-            for displacement_W in self.retreats_W(goal.T_action, held.keypoints_W(X_WT_now)):
+            full = self.task.category in FULL_RELEASE_CATEGORIES
+            self.run("release", release(toolbox, cell, 2 * FINGER_MAX_OPENING_M if full else None))
+            for displacement_W in self.retreats_W(goal.T_action, held.keypoints_W(X_WT_now))(tool_pose_now(toolbox)):
                 self.run("retreat", retreat(toolbox, cell, displacement_W, float(np.linalg.norm(displacement_W))))
             return
         raise failure
 
-    def retreats_W(self, T_action: np.ndarray, keypoints_W: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """The retreat after placing, as two world displacements: out along the exit axis the
-        keypoints will have after T_action, then straight up."""
-        start, end = EXIT_AXES[self.task.category]
-        axis_W = T_action[:3, :3] @ (keypoints_W[end] - keypoints_W[start])
-        return self.config.retreat_m * axis_W / np.linalg.norm(axis_W), np.array([0.0, 0.0, self.config.retreat_up_m])
+    def retreats_W(
+        self, T_action: np.ndarray, keypoints_W: Mapping[str, np.ndarray]
+    ) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """The retreat after placing with the tool at X_WT_place, as two world displacements: out
+        along the exit axis the keypoints will have after T_action (else back along the tool's
+        approach axis), then straight up."""
+
+        def displacements(X_WT_place: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            if self.task.category in EXIT_AXES:
+                start, end = EXIT_AXES[self.task.category]
+                axis_W = T_action[:3, :3] @ (keypoints_W[end] - keypoints_W[start])
+            else:
+                axis_W = -X_WT_place[:3, 2]
+            back_W = self.config.retreat_m * axis_W / np.linalg.norm(axis_W)
+            return back_W, np.array([0.0, 0.0, self.config.retreat_up_m])
+
+        return displacements
 
     def _back_off(self) -> None:
         """After a failed pick: let go, back off upwards and return home for another look."""

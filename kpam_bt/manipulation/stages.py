@@ -113,12 +113,8 @@ def line_motion(
     return _execution(toolbox, trajectory, allowed, held_body, ends_in_contact)
 
 
-def open_gripper(
-    toolbox: Toolbox, width_m: float, force_N: float | None = None, done_at_width_m: float | None = None
-) -> Motion:
-    """Open to width_m; with done_at_width_m, done as soon as the fingers are that far apart."""
-    done_early = None if done_at_width_m is None else (lambda gripper: gripper.width_m() >= done_at_width_m)
-    return GripperMotion(toolbox.gripper, lambda gripper: gripper.open(width_m, force_N), done_early)
+def open_gripper(toolbox: Toolbox, width_m: float, force_N: float | None = None) -> Motion:
+    return GripperMotion(toolbox.gripper, lambda gripper: gripper.open(width_m, force_N))
 
 
 def close_gripper(toolbox: Toolbox) -> Motion:

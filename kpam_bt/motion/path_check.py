@@ -116,11 +116,12 @@ class _MirrorShape:
     mirror_body: int
 
 
-def _live_inertial_pose(client: int, body: int, link: int) -> np.ndarray:
+def _live_inertial_pose(client: int, body: int, link: int) -> tuple[tuple, tuple]:
+    """The live link's inertial frame as pybullet's (position, xyzw quaternion)."""
     if link < 0:
-        return from_pos_quat(*p.getBasePositionAndOrientation(body, physicsClientId=client))
+        return p.getBasePositionAndOrientation(body, physicsClientId=client)
     state = p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=client)
-    return from_pos_quat(state[0], state[1])
+    return state[0], state[1]
 
 
 def _copy_shape(live: int, mirror: int, body: int, link: int, index: int, entry: tuple) -> tuple[int, np.ndarray]:
@@ -190,6 +191,7 @@ class PathChecker:
                     self._shapes.append(_MirrorShape(name, body, link, X_IS, mirror_body))
         self._self_pairs = _self_collision_pairs(self._robot) if config.check_self_collision else []
         self._proxies: dict[bytes, _MirrorShape] = {}
+        self._X_IS_pos_quat = [to_pos_quat(shape.X_IS) for shape in self._shapes]
         self.sync()
 
     def close(self) -> None:
@@ -204,10 +206,13 @@ class PathChecker:
         self.close()
 
     def sync(self) -> None:
-        """Copy the live poses of every mirrored body into the mirror."""
-        for shape in self._shapes:
-            X_WS = _live_inertial_pose(self.live_client, shape.live_body, shape.live_link) @ shape.X_IS
-            p.resetBasePositionAndOrientation(shape.mirror_body, *to_pos_quat(X_WS), physicsClientId=self._client)
+        """Copy the live poses of every mirrored body into the mirror (pybullet's own transform
+        maths: this runs before every check, for every convex piece)."""
+        for shape, (position_IS, quat_IS) in zip(self._shapes, self._X_IS_pos_quat):
+            position, quat = p.multiplyTransforms(
+                *_live_inertial_pose(self.live_client, shape.live_body, shape.live_link), position_IS, quat_IS
+            )
+            p.resetBasePositionAndOrientation(shape.mirror_body, position, quat, physicsClientId=self._client)
 
     def check(
         self,
