@@ -139,7 +139,7 @@ def test_solve_kpam_turns_to_the_next_yaw_where_the_spec_leaves_it_free():
     assert np.allclose(R_1, rot_z(np.pi / 2), atol=1e-3)
 
 
-def test_solve_kpam_reports_unseen_keypoints_and_an_infeasible_spec():
+def test_solve_kpam_refuses_keypoints_it_never_saw():
     task = load_task("mug_on_rack")
     put(keys.KEYPOINTS, estimate(mug_at(np.eye(4)), {"handle_center": 0.0}))
     solve = registry.load("skill", "SolveKpam")()

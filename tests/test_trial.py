@@ -65,7 +65,7 @@ def test_run_json_and_the_recording_of_a_successful_trial(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [0, 4])
+@pytest.mark.parametrize("seed", [4, 5])
 def test_the_mug_on_shelf_tree_succeeds(seed):
     result = run_trial("mug_on_shelf", seed)
     assert result.success, (result.failure_reason, result.recoveries)
@@ -74,9 +74,19 @@ def test_the_mug_on_shelf_tree_succeeds(seed):
 
 @pytest.mark.slow
 def test_a_hidden_handle_triggers_the_viewpoint_recovery_and_the_trial_still_succeeds():
-    # Seen from home, mug 3's handle is behind its body (tests/test_skills.py measures it); the shelf
-    # task needs it too, for the grasp planner to keep the fingers off the handle.
-    result = run_trial("mug_on_shelf", 3)
+    # Seen from home, mug 0's handle is behind its body (confidence 0.2); the shelf task needs it
+    # too, for the grasp planner to keep the fingers off the handle.
+    result = run_trial("mug_on_shelf", 0)
     fired = [(record["name"], record["code"]) for record in result.recoveries]
     assert fired and fired[0] == ("next viewpoint", "LOW_CONFIDENCE")
+    assert "handle_center" in result.recoveries[0]["message"]
     assert result.success, (result.failure_reason, result.recoveries)
+
+
+@pytest.mark.slow
+def test_the_mug_on_rack_tree_hangs_a_mug_after_looking_again():
+    # Mug 1's handle is hidden from home (confidence 0.35); a second view finds it, and the mug is hung on the peg.
+    result = run_trial("mug_on_rack", 1)
+    assert [record["name"] for record in result.recoveries][:1] == ["next viewpoint"]
+    assert result.success, (result.failure_reason, result.recoveries)
+    assert result.metrics["handle_to_peg_axis_m"] < 0.04

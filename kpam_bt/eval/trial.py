@@ -163,7 +163,22 @@ class _TickRecorder:
     def _log_state(self) -> None:
         cell, asset = self.cell, self.cell.asset
         self.recorder.log_robot(cell.robot)
-        self.recorder.log_object(asset.name, cell.client, cell.bodies["object"], cell.X_WO(), asset.category, asset.keypoints_O)
+        self.recorder.log_object(
+            asset.name, cell.client, cell.bodies["object"], cell.X_WO(), asset.category, asset.keypoints_O
+        )
+
+    def finish(self, tick: int, metrics: Mapping[str, float], failure: Mapping[str, str] | None) -> None:
+        """The scene as the judge left it (after its settling, which the cell's clock does not count), the verdict."""
+        from kpam_bt.eval.judges import JudgeConfig
+
+        self.recorder.set_time(tick=tick, sim_time_s=self.cell.sim_time_s + (JudgeConfig().settle_s if metrics else 0.0))
+        self._log_state()
+        for name, value in metrics.items():
+            self.recorder.log_scalar(f"judge/{name}", value)
+        if failure is None:
+            self.recorder.log_status("success")
+        else:
+            self.recorder.log_status(f"failed: {failure['code']} from {failure['skill']}: {failure['message']}", "WARN")
 
     def __call__(self, snapshot: Any) -> None:
         self.recorder.set_time(tick=snapshot.tick, sim_time_s=self.cell.sim_time_s)
@@ -228,10 +243,8 @@ def run_trial(
             if not verdict.success:
                 failure = {"code": JUDGE.upper(), "message": verdict.reason or "", "skill": JUDGE}
         judge_s = time.perf_counter() - judge_start_s
-        if recorder is not None:
-            for name, value in metrics.items():
-                recorder.log_scalar(f"judge/{name}", value)
-            recorder.log_status("success" if failure is None else f"failed: {failure['message']}", "INFO" if failure is None else "WARN")
+        if on_tick is not None:
+            on_tick.finish(execution.ticks + 1, metrics, failure)
         sim_time_s = cell.sim_time_s
     run = execution.as_dict()
     timings = {

@@ -73,7 +73,8 @@ class MotionSkill(Skill):
             status = self.motion.advance(self.config.steps_per_tick)
             # kpam_bt.motion steps pybullet itself; keep the cell's clock (captures, recordings) in step.
             self.cell.steps += self.motion.steps_taken - before
-            self._path_W.append(self._tool_W())
+            if self.resources.recorder is not None:
+                self._path_W.append(self._tool_W())
             if status.state is not MotionState.FAILED:
                 break
             replacement = self.retry(status)

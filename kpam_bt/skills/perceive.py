@@ -18,8 +18,11 @@ class Perceive(Skill):
     """Capture a view, segment the object and detect its keypoints with confidence.
 
     The object is searched for near the start area (``layout.object_start``, `expected_height_m`
-    above the table). The view's segmented points are appended to ``object_points``, the cloud of
-    the perception round (the tree forgets it when a pick attempt starts).
+    above the table). The first view of a perception round (the tree forgets ``object_points``
+    when a pick attempt starts) writes its segmented points to ``object_points``, the cloud the
+    grasp planner works on; later views add keypoint evidence only. (Merging the clouds of the
+    oblique recovery views misled the grasp planner: on mug_on_shelf seeds 0 and 3 the fingers
+    wedged on the wall and would not let go.)
     """
 
     @dataclass(frozen=True)
@@ -29,9 +32,11 @@ class Perceive(Skill):
         expected_height_m: float = 0.05  # the object's expected centroid height above the start area
 
     OUTPUT_PORTS = {
-        keys.KEYPOINTS_VIEW: PortInformation(KeypointEstimate, description="this view's keypoints (world frame, confidence)"),
+        keys.KEYPOINTS_VIEW: PortInformation(
+            KeypointEstimate, description="this view's keypoints (world frame, confidence)"
+        ),
         keys.OBJECT_POINTS: PortInformation(
-            np.ndarray, description="(N, 3) [m] the object's segmented points, every view of this round"
+            np.ndarray, description="(N, 3) [m] the object's segmented points in the round's first view"
         ),
     }
     errors = frozenset({ErrorCode.NO_OBJECT})
@@ -57,12 +62,11 @@ class Perceive(Skill):
             return self.fail(ErrorCode.NO_OBJECT, str(error))
         self.views += 1
         record_look(self.resources.recorder, f"{self.config.camera}_view", self.task.category, view)
-        try:
-            earlier = self.get_last_output(keys.OBJECT_POINTS)
-        except NoDataAvailable:
-            earlier = np.empty((0, 3))
         self._set_output(keys.KEYPOINTS_VIEW, view.keypoints)
-        self._set_output(keys.OBJECT_POINTS, np.vstack([earlier, view.points_W]))
+        try:
+            self.get_last_output(keys.OBJECT_POINTS)
+        except NoDataAvailable:
+            self._set_output(keys.OBJECT_POINTS, view.points_W)
         confidences = ", ".join(f"{name} {c:.2f}" for name, c in view.keypoints.confidence_of().items())
         self.feedback_message = f"view {self.views}: {len(view.points_W)} points; {confidences}"
         return Status.SUCCESS

@@ -14,7 +14,7 @@ class Release(MotionSkill):
 
     @dataclass(frozen=True)
     class Config(MotionSkill.Config):
-        width_m: float | None = 0.08  # the opening [m]; None: what it holds plus a clearance on each side
+        width_m: float | None = None  # the opening [m]; None: what it holds plus a clearance on each side
 
     errors = frozenset({ErrorCode.TIMEOUT})
 

@@ -87,7 +87,8 @@ class RePerceive(MotionSkill):
 
         yaw = next(self.yaws_rad, None)
         if yaw is None:
-            return self.fail(ErrorCode.UNREACHABLE, f"no hand turn reaches the holding point: {'; '.join(self.failures[-2:])}")
+            reasons = "; ".join(self.failures[-2:])
+            return self.fail(ErrorCode.UNREACHABLE, f"no hand turn reaches the holding point: {reasons}")
         R_WT = rot_z(yaw) @ self.X_WT_start[:3, :3]
         X_WT_goal = make_X(R_WT, self.holding_W - R_WT @ self.center_T)
         recorder = self.resources.recorder

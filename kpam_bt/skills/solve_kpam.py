@@ -87,7 +87,8 @@ class SolveKpam(Skill):
         if index > 0:
             optimum = self._solve(keypoints_W, 0)
             if rotation_angle_deg(solution.T_action[:3, :3] @ optimum.T_action[:3, :3].T) < self.config.same_action_deg:
-                return self.fail(ErrorCode.EXHAUSTED, f"the spec leaves no free degree of freedom: solution {index} is the optimum")
+                message = f"the spec leaves no free degree of freedom: solution {index} is the optimum"
+                return self.fail(ErrorCode.EXHAUSTED, message)
         self._set_output(keys.KPAM_SOLUTION, solution)
         self._record(solution, keypoints_W)
         self.feedback_message = f"solution {index}: {solution.status}, cost {solution.cost:.3g}"

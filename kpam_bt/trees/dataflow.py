@@ -13,8 +13,9 @@ KEYPOINT_VIEWS = "keypoint_views"
 pick attempt starts (the object may have moved)."""
 
 OBJECT_POINTS = "object_points"
-"""ndarray (N, 3) [m]: the object's segmented points from every view of this perception round. Perceive (in and
-out) -> MoveToViewpoint (where to look), PlanGrasp; forgotten when a pick attempt starts."""
+"""ndarray (N, 3) [m]: the object's segmented points in the first view of this perception round. Perceive (in and
+out) -> MoveToViewpoint (where to look), PlanGrasp, Grasp (the held object's proxy); forgotten when a pick
+attempt starts."""
 
 KEYPOINTS = "keypoints"
 """KeypointEstimate fused over the round's views. FuseKeypoints -> CheckKeypointConfidence, SolveKpam, PlanGrasp,
