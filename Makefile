@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml $(wildcard plugins/*/pyproject.toml)
 
 demo: $(STAMP)
 	mkdir -p runs
-	$(BIN)/kpam-bt scene mug_on_rack --seed 0 --rerun runs/demo.rrd
+	$(BIN)/kpam-bt run mug_on_rack --seed 1 --rerun runs/demo.rrd
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

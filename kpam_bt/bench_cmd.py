@@ -8,6 +8,7 @@ import importlib
 BENCHMARKS = {
     "solver": "kpam_bt.kpam.bench",
     "ik": "kpam_bt.motion.bench",
+    "cell": "kpam_bt.world.bench",
     "trial": "kpam_bt.eval.bench",
 }
 
