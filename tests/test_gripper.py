@@ -118,3 +118,26 @@ def test_a_lifted_box_stays_held_while_the_arm_moves_and_drops_when_opened(cell)
     cell.step(120)
     assert not gripper.grasp_check(box).held
     assert p.getBasePositionAndOrientation(box, physicsClientId=cell.client)[0][2] < 0.1  # fell to the table
+
+
+def test_opening_drops_the_grip_contacts_and_their_anchors_and_closing_grips_anew(cell):
+    box = _box_between_fingers(cell)
+    gripper = Gripper(cell.robot)
+    gripper.close(40.0)
+    _finish(gripper)
+
+    def finger_contacts() -> int:
+        return len(p.getContactPoints(cell.robot.body, box, physicsClientId=cell.client))
+
+    assert finger_contacts() > 0
+    # Letting go drops the contact points pybullet kept from the grip (and their friction anchors) ...
+    cell.robot.anchor_finger_friction(False)
+    assert finger_contacts() == 0
+    # ... and the fingers, still squeezing, touch the box again at the next step: where they really touch.
+    cell.step(1)
+    assert finger_contacts() > 0 and gripper.grasp_check(box).held
+    gripper.open()
+    assert _finish(gripper).state is ExecutionState.DONE
+    assert gripper.width_m() == pytest.approx(0.08, abs=1e-3)
+    cell.step(60)
+    assert finger_contacts() == 0

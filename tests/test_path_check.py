@@ -53,6 +53,12 @@ def test_a_path_through_the_pillar_is_refused_naming_it_and_one_above_passes(cel
         above = checker.check([Q_LOW, Q_HIGH, Q_HIGH_SWUNG])
         assert above.collision_free, above.describe()
         assert above.configurations_checked > 100  # densely interpolated, not just the waypoints
+        # A screen of the rows alone checks the waypoints only: it passes over the pillar between
+        # them, and stops at a waypoint inside it.
+        rows = checker.check([Q_LOW, Q_LOW_SWUNG], max_step_rad=np.inf)
+        assert rows.collision_free and rows.configurations_checked == 2
+        inside = checker.check([Q_LOW, 0.5 * (Q_LOW + Q_LOW_SWUNG), Q_LOW_SWUNG], max_step_rad=np.inf)
+        assert {c.body for c in inside.collisions} == {"pillar"} and inside.configurations_checked == 2
 
 
 def test_the_reported_collision_is_real_in_the_live_simulation(cell):

@@ -192,3 +192,40 @@ def test_fusing_a_hidden_view_with_a_clear_one_follows_the_clear_one(scene):
     if behind.confidence[k] > 0:
         assert np.linalg.norm(fused.p_W[k] - facing.p_W[k]) < 0.3 * np.linalg.norm(behind.p_W[k] - facing.p_W[k]) + 1e-9
     assert np.linalg.norm(fused.p_W[k] - truth) < 0.02
+
+
+@pytest.fixture(scope="module", params=[0, 3], ids=["sneaker0", "kids3"])
+def shoe(request, tmp_path_factory):
+    """A test shoe settled in the start area, its oracle detector, and where to look from (its centre, its back)."""
+    asset = load_asset(registry.load("category", "shoe").generate("test", request.param, tmp_path_factory.mktemp("shoe")))
+    with Cell.build(fixtures=("shelf", "rack")) as cell:
+        cell.drop_object(asset, np.random.default_rng(0))
+        X_WO = cell.X_WO()
+        center_W = X_WO[:3, 3] + X_WO[:3, :3] @ np.array([0.1, 0.0, 0.04])
+        back_W = -X_WO[:3, 0] * np.array([1.0, 1.0, 0.0])
+        detector = OracleKeypointDetector(
+            lambda: {name: transform_points(cell.X_WO(), p_O) for name, p_O in asset.keypoints_O.items()},
+            OracleDetectorConfig.for_category("shoe"),
+        )
+        yield cell, detector, center_W, back_W / np.linalg.norm(back_W)
+
+
+def _shoe_confidence(shoe, direction_W, elevation_deg) -> dict[str, float]:
+    cell, detector, center_W, _ = shoe
+    e = np.deg2rad(elevation_deg)
+    eye_W = center_W + 0.45 * (np.cos(e) * np.asarray(direction_W) + np.array([0.0, 0.0, np.sin(e)]))
+    observation = Camera("test", SMALL, lambda: look_at(eye_W, center_W)).capture(cell.client, np.random.default_rng(0))
+    mask = segment_object(observation, center_W, layout=cell.layout, fixtures=("shelf", "rack")).mask
+    return detector.detect(observation, mask).confidence_of()
+
+
+def test_heel_top_on_the_heel_counters_edge_is_seen_where_the_heel_is_and_hidden_behind_the_upper(shoe):
+    # heel_top is the top edge of the heel counter: nothing of the shoe lies beyond it, so its feature
+    # is the wall below it (FEATURE_TOWARD), which the camera sees from behind and from above.
+    back_W = shoe[3]
+    for direction, elevation_deg in ((back_W, 15.0), (back_W, 60.0), (-back_W, 30.0), (-back_W, 60.0)):
+        assert _shoe_confidence(shoe, direction, elevation_deg)["heel_top"] > 0.6, (direction, elevation_deg)
+    from_the_toe = _shoe_confidence(shoe, -back_W, 15.0)
+    assert from_the_toe["heel_top"] < 0.25  # low in front, the upper stands in front of the heel
+    assert from_the_toe["toe_top"] > 0.8
+    assert _shoe_confidence(shoe, back_W, 15.0)["toe_top"] < 0.5  # and from behind, low, the heel hides the toe

@@ -119,7 +119,10 @@ def test_solve_kpam_on_ground_truth_keypoints_hangs_the_handle_on_the_peg():
     solution = get(keys.KPAM_SOLUTION)
     assert solution.status == "optimal"
     handle_W = transform_points(solution.T_action, get(keys.KEYPOINTS).as_dict()["handle_center"])
-    target_W = transform_points(fixture_frames()["rack/peg_base"], np.array([0.06, 0.0, 0.0]))
+    from kpam_bt.kpam.spec import PointToPoint
+
+    on_peg = next(t for t in task.kpam.terms if isinstance(t, PointToPoint) and t.keypoint == "handle_center")
+    target_W = transform_points(fixture_frames()[on_peg.frame], np.asarray(on_peg.target, float))
     assert np.linalg.norm(handle_W - target_W) < 1e-4
     put(keys.KPAM_SOLUTION_INDEX, 1)  # the rack fixes every degree of freedom: no other solution
     solve.tick_once()

@@ -101,3 +101,70 @@ def test_a_motion_past_its_step_budget_times_out():
 )
 def test_node_names_become_entity_path_parts(name, entity):
     assert entity_name(name) == entity
+
+
+class Fingers:
+    """A gripper whose opening the test sets: `width_m` before the release, `opened_m` after it."""
+
+    def __init__(self, width_m: float, opened_m: float):
+        self.width, self.opened_m = width_m, opened_m
+
+    def width_m(self) -> float:
+        return self.width
+
+
+@pytest.mark.parametrize(
+    ("category", "held_m", "opened_m", "ok"),
+    [
+        ("shoe", 0.009, 0.048, True),  # held + 2 x 2 cm
+        ("shoe", 0.009, 0.012, False),  # barely opened: the fingers are still held
+        ("mug", 0.003, 0.080, True),  # fully open
+        ("mug", 0.003, 0.065, True),  # stopped by the mug's far wall: released all the same
+        ("mug", 0.003, 0.020, False),
+    ],
+)
+def test_release_fails_at_once_when_the_fingers_do_not_let_go(monkeypatch, category, held_m, opened_m, ok):
+    from types import SimpleNamespace
+
+    import kpam_bt.manipulation.carry as carry
+    from kpam_bt.skills.release import Release
+
+    fingers = Fingers(held_m, opened_m)
+    commanded = []
+
+    def release(toolbox, cell, width_m):
+        commanded.append(width_m)
+        fingers.width = fingers.opened_m
+        return Countdown(30)  # two ticks of 24 steps
+
+    monkeypatch.setattr(carry, "release", release)
+    monkeypatch.setattr(Release, "_touched", lambda self: ["object"])
+    skill = Release()
+    task = SimpleNamespace(category=category)
+    skill.setup(resources=Resources(task=task, cell=Clock(), extras={"toolbox": SimpleNamespace(gripper=fingers)}))
+    assert skill.tick_once() is None and skill.status == Status.RUNNING
+    skill.tick_once()
+    assert commanded == [pytest.approx(0.08 if category == "mug" else held_m + 0.04)]
+    if ok:
+        assert skill.status == Status.SUCCESS
+    else:
+        assert skill.status == Status.FAILURE
+        error = Blackboard.get("/error")
+        assert error.code is ErrorCode.COLLISION and "touching object" in error.message
+
+
+@pytest.mark.parametrize(("steps", "code"), [(0, ErrorCode.UNREACHABLE), (5, ErrorCode.COLLISION)])
+def test_a_carry_plan_that_collides_before_moving_is_unreachable_and_one_that_collides_moving_is_a_collision(steps, code):
+    from kpam_bt.skills.approach import Approach
+
+    skill = Approach()
+    skill.motion = Countdown(steps)
+    skill.motion.steps = steps
+    failure = MotionStatus(MotionState.FAILED, ErrorCode.COLLISION, "no collision-free motion")
+    outcome = skill.retry(failure)
+    if code is ErrorCode.COLLISION:
+        assert outcome is None  # the motion's own COLLISION stands
+    else:
+        assert outcome == Status.FAILURE
+        error = Blackboard.get("/error")
+        assert error.code is ErrorCode.UNREACHABLE and "no collision-free motion" in error.message

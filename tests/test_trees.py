@@ -98,7 +98,6 @@ def test_every_tree_succeeds_without_recovery_when_nothing_goes_wrong(tree):
     [
         ("CheckKeypointConfidence", E.LOW_CONFIDENCE, "next viewpoint"),
         ("Perceive", E.NO_OBJECT, "next viewpoint"),
-        ("SolveKpam", E.UNREACHABLE, "next kPAM solution"),
         ("Grasp", E.UNREACHABLE, "next grasp"),
         ("Grasp", E.GRASP_FAILED, "regrasp"),
         ("RePerceive", E.GRASP_LOST, "regrasp"),
@@ -106,6 +105,7 @@ def test_every_tree_succeeds_without_recovery_when_nothing_goes_wrong(tree):
         ("Place", E.GRASP_LOST, "regrasp"),
         ("Approach", E.UNREACHABLE, "other kPAM solution"),
         ("Place", E.UNREACHABLE, "other kPAM solution"),
+        ("RePerceive", E.UNREACHABLE, "other kPAM solution"),
     ],
 )
 def test_each_recovery_fires_on_its_error_code_and_the_trial_still_succeeds(skill, code, expected):
@@ -155,6 +155,14 @@ def test_viewpoint_recovery_is_bounded_and_ends_with_the_low_confidence_reason()
     assert updates(log, "SolveKpam") == 0
 
 
+def test_when_the_viewpoints_run_out_the_low_confidence_stands():
+    result = run("mug_on_rack", {"CheckKeypointConfidence": [E.LOW_CONFIDENCE] * 50, "MoveToViewpoint": [S, E.EXHAUSTED]})
+    assert not result.success
+    assert (result.failure_reason.code, result.failure_reason.skill) == (E.LOW_CONFIDENCE, "CheckKeypointConfidence")
+    assert result.failure_reason.message.endswith("(next viewpoint: MoveToViewpoint: scripted EXHAUSTED)")
+    assert fired(result) == [("next viewpoint", E.LOW_CONFIDENCE)] * 2
+
+
 def test_tree_options_override_the_bounds():
     result = run("mug_on_rack", {"CheckKeypointConfidence": [E.LOW_CONFIDENCE] * 50}, max_new_views=1)
     assert fired(result) == [("next viewpoint", E.LOW_CONFIDENCE)]
@@ -191,6 +199,30 @@ def test_an_unreachable_place_uses_the_next_kpam_solution_without_regrasping():
     assert Blackboard.get("/" + keys.KPAM_SOLUTION_INDEX) == 1
 
 
+def test_with_no_other_kpam_solution_the_unreachable_carry_stands_and_the_next_grasp_is_tried():
+    log: list = []
+    result = run("mug_on_rack", {"Approach": [E.UNREACHABLE], "SolveKpam (next solution)": [E.EXHAUSTED]}, log)
+    assert result.success
+    assert fired(result) == [("other kPAM solution", E.UNREACHABLE), ("regrasp", E.UNREACHABLE)]
+    assert result.recoveries[1].skill == "Approach"
+    assert "other kPAM solution: SolveKpam (next solution): scripted EXHAUSTED" in result.recoveries[1].message
+    assert updates(log, "Open gripper") == 1
+    assert Blackboard.get("/" + keys.GRASP_INDEX) == 1
+
+
+def test_a_carry_that_stays_unreachable_fails_unreachable_not_exhausted():
+    result = run("mug_on_rack", {"Approach": [E.UNREACHABLE] * 50, "SolveKpam (next solution)": [E.EXHAUSTED] * 50})
+    assert not result.success
+    assert (result.failure_reason.code, result.failure_reason.skill) == (E.UNREACHABLE, "Approach")
+    assert [name for name, _ in fired(result)].count("regrasp") == 2
+
+
+def test_a_recovery_action_failing_otherwise_than_exhausted_escalates_with_its_own_reason():
+    result = run("mug_on_rack", {"Approach": [E.UNREACHABLE], "SolveKpam (next solution)": [E.INFEASIBLE]})
+    assert not result.success
+    assert (result.failure_reason.code, result.failure_reason.skill) == (E.INFEASIBLE, "SolveKpam (next solution)")
+
+
 def test_an_unreachable_grasp_tries_the_next_candidate_without_reperceiving():
     log: list = []
     result = run("mug_on_rack", {"Grasp": [E.UNREACHABLE]}, log)
@@ -203,7 +235,7 @@ def test_an_unreachable_grasp_tries_the_next_candidate_without_reperceiving():
 def test_every_recovery_bound_holds_when_everything_keeps_failing():
     script = {
         "Perceive": [E.NO_OBJECT] * 3,
-        "SolveKpam": [E.UNREACHABLE] * 2,
+        "Approach": [E.UNREACHABLE] * 10,
         "Grasp": [E.UNREACHABLE, E.GRASP_FAILED] * 10,
     }
     result = run("mug_on_rack", script)

@@ -114,7 +114,7 @@ _CONTRACTS: dict[str, tuple[str, dict, dict, set]] = {
         "Solve kPAM.",
         {"keypoints": _port(Keypoints, "fused keypoints"), "kpam_solution_index": _port(int, "which solution", default_value=0)},
         {"kpam_solution": _port(Solution, "the action")},
-        {E.INFEASIBLE, E.UNREACHABLE},
+        {E.INFEASIBLE, E.EXHAUSTED, E.LOW_CONFIDENCE},
     ),
     "PlanGrasp": (
         "Plan grasps.",
@@ -155,7 +155,7 @@ _CONTRACTS: dict[str, tuple[str, dict, dict, set]] = {
         {},
         {E.UNREACHABLE, E.GRASP_LOST, E.COLLISION, E.TIMEOUT},
     ),
-    "Release": ("Open the gripper.", {}, {}, {E.TIMEOUT}),
+    "Release": ("Open the gripper.", {}, {}, {E.COLLISION, E.TIMEOUT}),
     "Retreat": ("Back off.", {}, {}, {E.UNREACHABLE, E.COLLISION, E.TIMEOUT}),
 }
 

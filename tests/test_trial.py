@@ -90,3 +90,24 @@ def test_the_mug_on_rack_tree_hangs_a_mug_after_looking_again():
     assert [record["name"] for record in result.recoveries][:1] == ["next viewpoint"]
     assert result.success, (result.failure_reason, result.recoveries)
     assert result.metrics["handle_to_peg_axis_m"] < 0.04
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_shoe_on_rack_tree_puts_a_shoe_on_the_rack(seed):
+    # From home the wrist camera sees heel_top on the heel counter's edge (confidence about 0.9): no recovery needed.
+    result = run_trial("shoe_on_rack", seed)
+    assert result.success, (result.failure_reason, result.recoveries)
+    assert result.recoveries == []
+    assert result.metrics["touches_shoe_rack"] == 1.0 and result.metrics["robot_contact"] == 0.0
+
+
+@pytest.mark.slow
+def test_a_shoe_whose_heel_is_out_of_view_is_looked_at_again_and_an_unreachable_carry_regrasps():
+    # Shoe 2 (a boot) shows heel_top outside the wrist image from home; its spec fixes the yaw, so when
+    # the carry is unreachable there is no other kPAM solution and the next grasp is tried.
+    result = run_trial("shoe_on_rack", 2)
+    fired = [(record["name"], record["code"]) for record in result.recoveries]
+    assert fired[0] == ("next viewpoint", "LOW_CONFIDENCE") and "heel_top" in result.recoveries[0]["message"]
+    assert ("regrasp", "UNREACHABLE") in fired
+    assert result.success, (result.failure_reason, result.recoveries)

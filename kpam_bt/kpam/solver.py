@@ -58,6 +58,7 @@ from scipy.linalg.lapack import dgesdd, dgesv, dpotrf, dsyevd
 
 from kpam_bt.kpam.preference import Preference, twist_about
 from kpam_bt.kpam.problem import KeypointsError, KpamProblem, build_problem, keypoint_matrix, minus_skew
+from kpam_bt.kpam.solution import KpamSolution  # re-exported: its home is the light kpam_bt.kpam.solution
 from kpam_bt.kpam.spec import KpamSpec, PointToPoint
 
 _INF = 1e20
@@ -96,31 +97,6 @@ class SolverSettings:
 
 
 DEFAULT_SETTINGS = SolverSettings()
-
-
-@dataclass(frozen=True)
-class KpamSolution:
-    """The action and how well it meets the spec.
-
-    `cost` is the spec's cost (preferences excluded); `residuals` maps each term's place in the
-    spec (``costs[0]``, ``constraints[1]``) to its cost (costs) or its violation (constraints);
-    `conflicting` describes the constraints an infeasible spec cannot meet together.
-    """
-
-    T_action: np.ndarray
-    cost: float
-    residuals: dict[str, float]
-    max_violation: float
-    iterations: int
-    status: str  # 'optimal' | 'infeasible' | 'max_iterations'
-    solve_time_s: float
-    conflicting: tuple[str, ...] = ()
-
-    @property
-    def message(self) -> str:
-        if self.status == "infeasible":
-            return f"infeasible: {' conflicts with '.join(self.conflicting)}"
-        return self.status
 
 
 class _Compiled:

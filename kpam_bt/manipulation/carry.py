@@ -162,7 +162,7 @@ def placeable(
     grasp X_WG and the pre-place pose T_approach X_WG, and the arm can follow the straight lines from
     there to the place pose T_action X_WG and on by each displacement `retreats_W(X_WT_place)`
     gives (world vectors [m]) -- the lines `place_along` and `retreat` will move along -- with the arm clear of
-    the cell at the ends of those lines."""
+    the cell all along those lines (an elbow can dip to the table midway along a line whose ends are clear)."""
     cartesian = toolbox.config.planner.cartesian
     _ignore_object = (Allowance("object"),)  # it will be in the hand, not where it stands now
 
@@ -177,15 +177,16 @@ def placeable(
         for displacement_W in retreats_W(goals[0]):
             goals.append(goals[-1].copy())
             goals[-1][:3, 3] += displacement_W
-        configurations = [q]
+        lines = [q[None, :]]
         try:
             for X_WT_next in goals:
-                configurations.append(plan_cartesian_line(X_WT, X_WT_next, configurations[-1], TOOL_FRAME, cartesian).q[-1])
+                lines.append(plan_cartesian_line(X_WT, X_WT_next, lines[-1][-1], TOOL_FRAME, cartesian).q)
                 X_WT = X_WT_next
         except CartesianPathError:
             return False
-        # The arm alone (the object's proxy is not known before the grasp) must clear the cell at
-        # the ends of those lines.
-        return all(toolbox.checker.check(q[None, :], allowances=_ignore_object).collision_free for q in configurations)
+        # The arm alone (the object's proxy is not known before the grasp) must clear the cell along
+        # those lines, screened at their waypoints (every `max_translation_step_m` of tool travel);
+        # the lines planned for real are checked densely before they run.
+        return toolbox.checker.check(np.vstack(lines), allowances=_ignore_object, max_step_rad=np.inf).collision_free
 
     return test

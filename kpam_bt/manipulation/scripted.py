@@ -16,7 +16,10 @@ One trial of a task on one test-split instance:
    tool's approach axis, and let the task's judge settle the scene and score it.
 
 `ScriptedOutcome.stage_failed` names the stage that failed (None on success, 'judge' when every
-motion ran but the judge refused the result).
+motion ran but the judge refused the result). Besides the judge's metrics, ground truth gives
+``place_keypoint_error_m`` (how far the keypoints are, before release, from where T_action was to
+put them) and ``release_shift_m`` (how far they then moved by the end of the judge's settling:
+a released object that turned, slid or was dragged by the retreat).
 """
 
 from __future__ import annotations
@@ -101,20 +104,24 @@ class _StageFailed(Exception):
         super().__init__(f"{stage}: {reason}")
 
 
-def acceptance_instance(task: Task, seed: int, out_dir: Path) -> Path:
-    """The seed's test-split instance directory: instance `seed`, or the seed-th regular mug for the
-    rack (read from the instances' tags; instances already in out_dir are reused)."""
+def acceptance_instance(task: Task, seed: int, out_dir: Path, tag: str | None = None, max_index: int = 10_000) -> Path:
+    """The seed's test-split instance directory: the seed-th instance carrying `tag` (read from the
+    instances' tags, e.g. 'small' for the small-handled mugs); tag None: the task's default, the
+    seed-th regular mug for the rack and instance `seed` otherwise. Instances already in out_dir are
+    reused. UserInputError when no instance up to max_index carries the tag."""
     category = registry.load("category", task.category)
-    if task.name not in REGULAR_ONLY_TASKS:
+    if tag is None and task.name not in REGULAR_ONLY_TASKS:
         return category.generate("test", seed, out_dir)
-    found, index = -1, -1
-    while found < seed:
-        index += 1
+    wanted = "regular" if tag is None else tag
+    found = -1
+    for index in range(max_index):
         directory = out_dir / instance_name(task.category, "test", index)
         if not (directory / "object.yaml").is_file():
             directory = category.generate("test", index, out_dir)
-        found += "regular" in (yaml.safe_load((directory / "object.yaml").read_text()).get("tags") or [])
-    return directory
+        found += wanted in (yaml.safe_load((directory / "object.yaml").read_text()).get("tags") or [])
+        if found == seed:
+            return directory
+    raise UserInputError(f"tag: fewer than {seed + 1} '{task.category}' test instances among the first {max_index} are tagged '{wanted}'")
 
 
 def ground_truth_keypoints(cell: Cell) -> dict[str, np.ndarray]:
@@ -177,6 +184,7 @@ class _Trial:
         self.attempts = 0
         self.attempt_failures: list[str] = []
         self.place_error_m: float | None = None
+        self.placed_W: dict[str, np.ndarray] | None = None  # ground-truth keypoints at the place pose, before release
 
     def timed(self, name: str, work: Callable[[], object]) -> object:
         start = time.perf_counter()
@@ -253,7 +261,8 @@ class _Trial:
                 raise _StageFailed("carry", error.code, str(error)) from error
             self.run("carry", move_tool_to(toolbox, cell, goal.X_WT_preplace, held=held, q_seed=q_preplace))
             self.run("place", place_along(toolbox, cell, goal.X_WT_preplace, goal.X_WT_place, held=held))
-            self.place_error_m = _keypoint_error_m(ground_truth_keypoints(cell), goal.T_action, held.keypoints_W(X_WT_now))
+            self.placed_W = ground_truth_keypoints(cell)
+            self.place_error_m = _keypoint_error_m(self.placed_W, goal.T_action, held.keypoints_W(X_WT_now))
             full = self.task.category in FULL_RELEASE_CATEGORIES
             self.run("release", release(toolbox, cell, 2 * FINGER_MAX_OPENING_M if full else None))
             for displacement_W in self.retreats_W(goal.T_action, held.keypoints_W(X_WT_now))(tool_pose_now(toolbox)):
@@ -299,14 +308,17 @@ def scripted_pick_and_place(
     object_dir: str | Path | None = None,
     perception: str = "ground_truth_keypoints",
     config: ScriptedConfig = ScriptedConfig(),
+    tag: str | None = None,
 ) -> ScriptedOutcome:
-    """One scripted trial of a shipped task (or task file) on the seed's test instance (or `object_dir`)."""
+    """One scripted trial of a shipped task (or task file) on the seed's test instance (or
+    `object_dir`); `tag` picks the seed-th test instance with that tag instead (`acceptance_instance`:
+    tag='small' runs the rack on the small-handled mugs the task skips by default)."""
     if perception not in PERCEPTION_MODES:
         raise UserInputError(f"perception: '{perception}' is not a perception mode {choices(PERCEPTION_MODES)}")
     start_s = time.perf_counter()
     task = load_task(task_name)
     if object_dir is None:
-        object_dir = acceptance_instance(task, seed, cache_dir() / "instances")
+        object_dir = acceptance_instance(task, seed, cache_dir() / "instances", tag)
     asset: ObjectAsset = load_asset(object_dir)
     with ExitStack() as stack:
         cell = stack.enter_context(
@@ -340,6 +352,9 @@ def _outcome(
     sim_s = (trial.cell.steps + trial.motion_steps) * trial.cell.time_step_s
     if trial.place_error_m is not None:  # ground truth, measured before release: how well the hand delivered
         metrics = {**metrics, "place_keypoint_error_m": trial.place_error_m}
+    if trial.placed_W is not None:  # ground truth: how far the object moved from the place pose by the end
+        now_W = ground_truth_keypoints(trial.cell)
+        metrics["release_shift_m"] = max(float(np.linalg.norm(now_W[n] - p_W)) for n, p_W in trial.placed_W.items())
     timings = {"setup_s": setup_s, **trial.timings, "total_s": time.perf_counter() - start_s, "sim_s": sim_s}
     return ScriptedOutcome(
         task.name, seed, asset.name, stage is None, stage, code.name if code else None, reason, dict(metrics), timings, trial.attempts,

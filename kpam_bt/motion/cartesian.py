@@ -5,7 +5,10 @@ slerp, with one pose every max_translation_step_m / max_rotation_step_rad (which
 Each pose is solved by IK seeded with the previous solution (and, where that only finds a far
 branch, with q7 shifted a little); a failed solve, or any joint moving more than
 max_joint_jump_rad between neighbours (the solver jumped to another branch, so the tool would
-leave the line between the waypoints), rejects the line. `trajectory_along_path` then
+leave the line between the waypoints), rejects the line. Near a singularity the joints move fast
+but continuously along a line: there a step whose joints move too far is halved (up to
+max_subdivisions times), and the line passes when the halves' moves shrink under the limit; a
+jump to another branch does not shrink, and still rejects it. `trajectory_along_path` then
 times the joint path without stopping at its points.
 
 This is the paper's approach to the place pose: T_approach -> T_action, a straight line along the
@@ -40,6 +43,7 @@ class CartesianConfig:
     max_translation_step_m: float = 0.005
     max_rotation_step_rad: float = math.radians(2.0)
     max_joint_jump_rad: float = 0.15  # between neighbouring waypoints, any joint
+    max_subdivisions: int = 2  # a step jumping further is halved this many times at most (steps down to 1/4)
     q7_shifts_rad: tuple[float, ...] = (0.03, -0.03, 0.08, -0.08)  # tried when the seed's q7 leaves only a far branch
     ik: IkConfig = IkConfig()
 
@@ -83,16 +87,35 @@ def plan_cartesian_line(
     Raises CartesianPathError naming the first waypoint where IK fails or a joint jumps.
     """
     poses = interpolate_line(X_WT_start, X_WT_goal, config)
-    q = [np.asarray(q_start, dtype=float)]
+    path_X, path_q = [poses[0]], [np.asarray(q_start, dtype=float)]
     for i, X in enumerate(poses[1:], start=1):
-        q_next = _nearest_solution(X, q[-1], frame, config)
-        if q_next is None:
-            raise CartesianPathError(i, len(poses) - 1, "no IK solution")
-        jump = float(np.max(np.abs(q_next - q[-1])))
-        if jump > config.max_joint_jump_rad:
-            raise CartesianPathError(i, len(poses) - 1, f"a joint jumps {jump:.3f} rad (limit {config.max_joint_jump_rad})")
-        q.append(q_next)
-    return CartesianPath(poses, np.stack(q))
+        failure = _extend(path_X, path_q, X, frame, config, config.max_subdivisions)
+        if failure is not None:
+            raise CartesianPathError(i, len(poses) - 1, failure)
+    return CartesianPath(np.stack(path_X), np.stack(path_q))
+
+
+def _extend(path_X: list, path_q: list, X: np.ndarray, frame: str, config: CartesianConfig, subdivisions: int) -> str | None:
+    """Append the step from the path's last pose to X (halved while its joints jump and
+    `subdivisions` allow); the reason it fails, or None."""
+    q_next = _nearest_solution(X, path_q[-1], frame, config)
+    if q_next is None:
+        return "no IK solution"
+    jump = float(np.max(np.abs(q_next - path_q[-1])))
+    if jump <= config.max_joint_jump_rad:
+        path_X.append(X)
+        path_q.append(q_next)
+        return None
+    if subdivisions == 0:
+        return f"a joint jumps {jump:.3f} rad (limit {config.max_joint_jump_rad})"
+    middle = _midpoint(path_X[-1], X)
+    return _extend(path_X, path_q, middle, frame, config, subdivisions - 1) or _extend(path_X, path_q, X, frame, config, subdivisions - 1)
+
+
+def _midpoint(X_a: np.ndarray, X_b: np.ndarray) -> np.ndarray:
+    """The pose halfway from X_a to X_b: mean translation, slerped rotation."""
+    rotation = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([X_a[:3, :3], X_b[:3, :3]])))(0.5).as_matrix()
+    return make_X(rotation, 0.5 * (X_a[:3, 3] + X_b[:3, 3]))
 
 
 def _nearest_solution(X: np.ndarray, q_previous: np.ndarray, frame: str, config: CartesianConfig) -> np.ndarray | None:

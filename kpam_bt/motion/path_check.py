@@ -220,11 +220,15 @@ class PathChecker:
         finger_width_m: float | None = None,
         allowances: Sequence[Allowance] = (),
         attached: AttachedBody | None = None,
+        max_step_rad: float | None = None,
     ) -> PathCheckResult:
         """Check the polyline through the rows of `path` (N, 7), densely interpolated.
 
         finger_width_m: the gripper opening along the path (default: the live robot's now).
+        max_step_rad: the interpolation step (default: the config's); np.inf checks the rows only
+        (a quick screen of a dense path, e.g. a planned line's waypoints).
         """
+        step_rad = self.config.max_step_rad if max_step_rad is None else max_step_rad
         self.sync()
         q_path = np.atleast_2d(np.asarray(path, dtype=float))
         width = self.live_robot.gripper_width() if finger_width_m is None else finger_width_m
@@ -236,7 +240,7 @@ class PathChecker:
         done = 0.0
         checked = 0
         for waypoint, (q_from, q_to) in enumerate(self._segments(q_path)):
-            n = max(1, math.ceil(float(np.max(np.abs(q_to - q_from))) / self.config.max_step_rad))
+            n = max(1, math.ceil(float(np.max(np.abs(q_to - q_from))) / step_rad))
             first = 0 if waypoint == 0 else 1
             for k in range(first, n + 1):
                 fraction = (done + lengths[waypoint] * k / n) / total if len(q_path) > 1 else 1.0

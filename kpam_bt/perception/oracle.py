@@ -16,9 +16,13 @@ detector would: a keypoint's confidence is the product of
   front of it (the object's own body occludes it); or when it is a non-object pixel more than
   ``occluder_margin_m`` in front of the object there (a finger, a fixture, another object);
 - outlined (surface keypoints only): the apparent area of the object surface the camera sees
-  within ``feature_radius_m`` of the keypoint and beyond it, outward from the centroid of the
-  seen object points, over ``feature_area_m2`` (capped at 1). Each object pixel at depth d shows
-  (d / fx)(d / fy) square metres.
+  within ``feature_radius_m`` of the keypoint and on its feature's side, over ``feature_area_m2``
+  (capped at 1). Each object pixel at depth d shows (d / fx)(d / fy) square metres. The feature's
+  side is, by default, beyond the keypoint outward from the centroid of the seen object points
+  (a handle's outer part); a keypoint on an extremity, such as the shoe's ``heel_top`` on the top
+  edge of the heel counter, has nothing beyond it, so FEATURE_TOWARD names another keypoint and
+  the feature is the surface from the keypoint towards that one (the heel counter's wall, from
+  ``heel_top`` down towards ``heel_bottom``).
 
 Interior keypoints are never on a visible surface: a mug's ``top_center`` floats at the centre of
 its rim and ``bottom_center`` sits under the body (and below the table margin segmentation cuts
@@ -57,6 +61,13 @@ INFERABLE_DEPTH_M: dict[str, dict[str, float]] = {
 }
 
 
+# Surface keypoints on an extremity of the object, and the keypoint towards which their feature
+# (the surface a detector recognises them by) runs from them.
+FEATURE_TOWARD: dict[str, dict[str, str]] = {
+    "shoe": {"heel_top": "heel_bottom"},
+}
+
+
 @dataclass(frozen=True)
 class OracleDetectorConfig:
     window_radius_m: float = 0.008  # disc around a keypoint's pixel checked for occlusion
@@ -67,6 +78,7 @@ class OracleDetectorConfig:
     feature_radius_m: float = 0.03  # the surface feature around a surface keypoint
     feature_area_m2: float = 2e-4  # apparent area of its outer part (beyond the keypoint) that is fully seen
     inferable_depth_m: tuple[tuple[str, float], ...] = ()  # (name, depth [m]) of the interior keypoints
+    feature_toward: tuple[tuple[str, str], ...] = ()  # (name, other keypoint) of the extremity keypoints
     full_range_m: float = 1.2
     max_range_m: float = 2.5
     position_noise_m: float = 0.0  # sigma of the Gaussian position error at full confidence
@@ -75,8 +87,13 @@ class OracleDetectorConfig:
 
     @classmethod
     def for_category(cls, category: str, **overrides: object) -> OracleDetectorConfig:
-        """The config with the category's interior keypoints (INFERABLE_DEPTH_M; none for an unknown one)."""
-        return cls(inferable_depth_m=tuple(sorted(INFERABLE_DEPTH_M.get(category, {}).items())), **overrides)
+        """The config with the category's interior and extremity keypoints (INFERABLE_DEPTH_M, FEATURE_TOWARD;
+        none for an unknown category)."""
+        return cls(
+            inferable_depth_m=tuple(sorted(INFERABLE_DEPTH_M.get(category, {}).items())),
+            feature_toward=tuple(sorted(FEATURE_TOWARD.get(category, {}).items())),
+            **overrides,
+        )
 
 
 def _disc(radius_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -123,24 +140,27 @@ class OracleKeypointDetector:
         seen_W = backproject(observation.depth, observation.K, observation.X_WC, object_mask)
         seen_depth = observation.depth[object_mask & np.isfinite(observation.depth) & (observation.depth > 0)]
         pixel_area_m2 = seen_depth.astype(float) ** 2 / (observation.K[0, 0] * observation.K[1, 1])
+        toward = dict(self.config.feature_toward)
         default_m = self.config.default_inferable_depth_m
-        confidence = np.array(
-            [
-                self._visibility(uv[i], z[i], interior.get(name, default_m), observation, object_mask)
-                * (1.0 if name in interior else self._outlined(p_W[i], seen_W, pixel_area_m2))
-                for i, name in enumerate(names)
-            ]
-        )
+        centroid_W = seen_W.mean(axis=0) if len(seen_W) else np.zeros(3)
+        confidence = np.zeros(len(names))
+        for i, name in enumerate(names):
+            confidence[i] = self._visibility(uv[i], z[i], interior.get(name, default_m), observation, object_mask)
+            if name not in interior:
+                feature_dir_W = truth[toward[name]] - p_W[i] if name in toward else p_W[i] - centroid_W
+                confidence[i] *= self._outlined(p_W[i], feature_dir_W, seen_W, pixel_area_m2)
         sigma = self.config.position_noise_m + self.config.unseen_noise_m * (1.0 - confidence)
         noisy_W = p_W + self._rng.standard_normal(p_W.shape) * sigma[:, None]
         return KeypointEstimate(names, noisy_W, confidence, self.source, observation.camera, observation.X_WC)
 
-    def _outlined(self, p_WK: np.ndarray, seen_W: np.ndarray, pixel_area_m2: np.ndarray) -> float:
-        """Seen area [m^2] within feature_radius_m of the keypoint, outward of it, over feature_area_m2 (<= 1)."""
+    def _outlined(
+        self, p_WK: np.ndarray, feature_dir_W: np.ndarray, seen_W: np.ndarray, pixel_area_m2: np.ndarray
+    ) -> float:
+        """Seen area [m^2] within feature_radius_m of the keypoint, on the side of feature_dir_W (3,), over
+        feature_area_m2 (<= 1)."""
         if len(seen_W) == 0:
             return 0.0
-        outward = p_WK - seen_W.mean(axis=0)
-        outward /= max(float(np.linalg.norm(outward)), 1e-9)
+        outward = feature_dir_W / max(float(np.linalg.norm(feature_dir_W)), 1e-9)
         offset = seen_W - p_WK
         near = np.einsum("ij,ij->i", offset, offset) <= self.config.feature_radius_m**2
         near_beyond = near & (offset @ outward > 0)

@@ -8,6 +8,7 @@ import numpy as np
 from py_trees.common import Status
 from py_trees.ports import PortInformation
 
+from kpam_bt.kpam.solution import KpamSolution
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.grasp import ExecutedGrasp
 from kpam_bt.skills.motion_skill import MotionSkill
@@ -27,7 +28,10 @@ def preplace_pose(problem: Any, X_WT_place: np.ndarray) -> np.ndarray:
 
 
 class PlaceSkill(MotionSkill):
-    """What Approach and Place share: the task's kPAM problem (for its approach offset)."""
+    """What Approach and Place share: the task's kPAM problem (for its approach offset), and what a
+    plan that fails before the arm moves means: a path that collides everywhere the planner looked
+    (the primitives report COLLISION) leaves the goal UNREACHABLE for this action, so the carry's
+    recovery may try another kPAM solution or grasp. A collision while moving stays COLLISION."""
 
     def setup(self, **kwargs: Any) -> None:
         from kpam_bt.kpam.problem import build_problem
@@ -35,6 +39,11 @@ class PlaceSkill(MotionSkill):
 
         super().setup(**kwargs)
         self.problem = build_problem(self.resources.require("task", self.name).kpam, fixture_frames(self.cell.layout))
+
+    def retry(self, failure: Any) -> Any:
+        if self.motion.steps_taken == 0 and failure.code is ErrorCode.COLLISION:
+            return self.fail(ErrorCode.UNREACHABLE, f"no collision-free path: {failure.reason}")
+        return None
 
 
 class Approach(PlaceSkill):
@@ -45,7 +54,7 @@ class Approach(PlaceSkill):
     """
 
     INPUT_PORTS = {
-        keys.ACTION: PortInformation(object, description="the action to carry out: " + KPAM_SOLUTION_DOC),
+        keys.ACTION: PortInformation(KpamSolution, description="the action to carry out: " + KPAM_SOLUTION_DOC),
         keys.GRASP: PortInformation(ExecutedGrasp, description="the executed grasp and the held object"),
     }
     OUTPUT_PORTS = {keys.PLACE_POSE: PortInformation(np.ndarray, description="4x4 X_WT of the tool at the place goal")}

@@ -6,6 +6,7 @@ import numpy as np
 from py_trees.common import Status
 from py_trees.ports import PortInformation
 
+from kpam_bt.kpam.solution import KpamSolution
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
@@ -24,7 +25,7 @@ class PlanGrasp(Skill):
 
     INPUT_PORTS = {
         keys.KEYPOINTS: PortInformation(KeypointEstimate, description="the fused keypoints (which part to grasp)"),
-        keys.KPAM_SOLUTION: PortInformation(object, description=KPAM_SOLUTION_DOC),
+        keys.KPAM_SOLUTION: PortInformation(KpamSolution, description=KPAM_SOLUTION_DOC),
         keys.OBJECT_POINTS: PortInformation(np.ndarray, description="(N, 3) [m] the object's segmented points"),
     }
     OUTPUT_PORTS = {

@@ -1,24 +1,73 @@
-"""Release: open the gripper a little wider than what it holds."""
+"""Release: open the gripper a little wider than what it holds (fully for a mug), and check that it did."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any
 
+from py_trees.common import Status
+
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.motion_skill import MotionSkill
 
 
 class Release(MotionSkill):
-    """Open the gripper to the configured width, or a little wider than it holds now (kpam_bt.manipulation.carry.release)."""
+    """Open the gripper (kpam_bt.manipulation.carry.release), then check the fingers really opened.
+
+    The opening is `width_m` when given; else fully for the categories in `full_open_categories`
+    (a mug's rim pinch has the whole inside of the mug for the inner finger, and a mug hung on its
+    peg needs room to settle), else what the hand holds plus `clearance_m` on each side (a finger
+    inside a shoe opened fully would slide under the upper). Fingers that stop more than
+    `blocked_margin_m` short of ``min(opening, held + 2 clearance_m)`` did not let go (wedged, or
+    glued by contact friction): the skill fails COLLISION at once, naming what they touch, instead
+    of the retreat dragging the object along and finding no path home tens of seconds later. (A
+    full opening may stop early where the inner finger meets the mug's far wall: that is released.)
+    """
 
     @dataclass(frozen=True)
     class Config(MotionSkill.Config):
-        width_m: float | None = None  # the opening [m]; None: what it holds plus a clearance on each side
+        width_m: float | None = None  # the opening [m]; None: by category (see the class docstring)
+        clearance_m: float = 0.02  # on each side of what the hand holds, when not opening fully
+        full_open_categories: tuple[str, ...] = ("mug",)  # categories released with the hand fully open
+        blocked_margin_m: float = 0.004  # fingers this much short of the opening did not let go
 
-    errors = frozenset({ErrorCode.TIMEOUT})
+    errors = frozenset({ErrorCode.COLLISION, ErrorCode.TIMEOUT})
 
     def start(self) -> Any:
         from kpam_bt.manipulation.carry import release
+        from kpam_bt.world.robot import FINGER_MAX_OPENING_M
 
-        return release(self.toolbox, self.cell, self.config.width_m)
+        held_m = self.toolbox.gripper.width_m()
+        clear_m = min(2 * FINGER_MAX_OPENING_M, held_m + 2 * self.config.clearance_m)
+        if self.config.width_m is not None:
+            self.width_m = self.config.width_m
+        elif self.task is not None and self.task.category in self.config.full_open_categories:
+            self.width_m = 2 * FINGER_MAX_OPENING_M
+        else:
+            self.width_m = clear_m
+        self.required_m = min(self.width_m, clear_m) - self.config.blocked_margin_m
+        return release(self.toolbox, self.cell, self.width_m)
+
+    def done(self) -> Status:
+        opened_m = self.toolbox.gripper.width_m()
+        if opened_m < self.required_m:
+            touched = ", ".join(self._touched()) or "nothing the cell knows"
+            message = (
+                f"the fingers stopped at {1000 * opened_m:.1f} mm of the {1000 * self.width_m:.1f} mm commanded, "
+                f"touching {touched}"
+            )
+            return self.fail(ErrorCode.COLLISION, message)
+        self.feedback_message = f"open at {1000 * opened_m:.1f} mm"
+        return Status.SUCCESS
+
+    def _touched(self) -> list[str]:
+        """The cell bodies the finger links touch now."""
+        import pybullet as p
+
+        from kpam_bt.world.robot import FINGER_JOINTS
+
+        robot, client = self.cell.robot.body, self.cell.client
+        touched = set()
+        for finger in FINGER_JOINTS:
+            touched |= {c[2] for c in p.getContactPoints(robot, linkIndexA=finger, physicsClientId=client)}
+        return sorted(name for name, body in self.cell.bodies.items() if body in touched)

@@ -10,6 +10,7 @@ import numpy as np
 from py_trees.common import Status
 from py_trees.ports import PortInformation
 
+from kpam_bt.kpam.solution import KpamSolution
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.grasp import ExecutedGrasp
 from kpam_bt.skills.motion_skill import MotionSkill
@@ -38,10 +39,10 @@ class RePerceive(MotionSkill):
         yaw_offsets_deg: tuple[float, ...] = (0.0, 45.0, -45.0, 90.0, -90.0, 180.0)  # turns tried, from the facing one
 
     INPUT_PORTS = {
-        keys.KPAM_SOLUTION: PortInformation(object, description="the action solved before the grasp: " + KPAM_SOLUTION_DOC),
+        keys.KPAM_SOLUTION: PortInformation(KpamSolution, description="the action solved before the grasp: " + KPAM_SOLUTION_DOC),
         keys.GRASP: PortInformation(ExecutedGrasp, description="the executed grasp and the held object"),
     }
-    OUTPUT_PORTS = {keys.ACTION: PortInformation(object, description="the corrected action: " + KPAM_SOLUTION_DOC)}
+    OUTPUT_PORTS = {keys.ACTION: PortInformation(KpamSolution, description="the corrected action: " + KPAM_SOLUTION_DOC)}
     errors = frozenset(
         {
             ErrorCode.GRASP_LOST,

@@ -8,15 +8,15 @@ import numpy as np
 from py_trees.common import Status
 from py_trees.ports import PortInformation
 
+from kpam_bt.kpam.solution import KpamSolution
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.trees import dataflow as keys
 
 
-KPAM_SOLUTION_DOC = "the action: a kpam_bt.kpam.solver.KpamSolution (T_action, cost, residuals, status)"
-"""Ports carrying a KpamSolution are typed `object`: its module imports the QP solver and Pinocchio, which a
-tree built offline must not load."""
+KPAM_SOLUTION_DOC = "the action: a KpamSolution (T_action, cost, residuals, status)"
+"""What a port typed `KpamSolution` carries (kpam_bt.kpam.solution: no solver imports, so a tree builds offline)."""
 
 
 def solve_near(problem, keypoints_W: dict[str, np.ndarray], R_reference: np.ndarray):
@@ -53,7 +53,7 @@ class SolveKpam(Skill):
             int, description="which solution along the free degree of freedom (0 = the optimum)", default_value=0
         ),
     }
-    OUTPUT_PORTS = {keys.KPAM_SOLUTION: PortInformation(object, description=KPAM_SOLUTION_DOC)}
+    OUTPUT_PORTS = {keys.KPAM_SOLUTION: PortInformation(KpamSolution, description=KPAM_SOLUTION_DOC)}
     errors = frozenset({ErrorCode.INFEASIBLE, ErrorCode.EXHAUSTED, ErrorCode.LOW_CONFIDENCE})
 
     def setup(self, **kwargs) -> None:

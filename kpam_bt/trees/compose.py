@@ -3,19 +3,25 @@
 Data flow (DESIGN.md; keys in `kpam_bt.trees.dataflow`), recoveries from the inside out::
 
     mug_on_rack {-}
-        Pick and place (recoveries <= R)      regrasp on GRASP_FAILED | GRASP_LOST:
-            Pick and place attempt {-}          open, back off, next grasp candidate, then all again
-                Forget earlier views and clouds, Start from the best kPAM solution
-                Perception (recoveries <= V)  next viewpoint on LOW_CONFIDENCE | NO_OBJECT
-                    Perceive, FuseKeypoints, CheckKeypointConfidence
-                Solve kPAM (recoveries <= K)  next kPAM solution (free DoF) on UNREACHABLE;
-                    SolveKpam                   INFEASIBLE escalates with the solver's reason
+        Pick and place (recoveries <= R)      regrasp on GRASP_FAILED | GRASP_LOST | UNREACHABLE:
+            Pick and place attempt {-}          open (puts down what the hand holds), back off,
+                Forget earlier views and clouds,  next grasp candidate, then all again
+                Start from the best kPAM solution
+                Perception (recoveries <= V)  next viewpoint on LOW_CONFIDENCE | NO_OBJECT;
+                    Perceive, FuseKeypoints,    none left (EXHAUSTED): the LOW_CONFIDENCE stands
+                    CheckKeypointConfidence
+                SolveKpam                     INFEASIBLE escalates with the solver's reason
                 Pick (recoveries <= G)        next grasp candidate on UNREACHABLE
                     PlanGrasp, Grasp
-                Carry (recoveries <= K)       next kPAM solution, solved again, on UNREACHABLE
-                    RePerceive, Approach, Place
-        Release
+                Carry (recoveries <= K)       next kPAM solution (free DoF), solved again, on UNREACHABLE;
+                    RePerceive, Approach, Place   none left (EXHAUSTED): the UNREACHABLE stands
+        Release                               COLLISION when the fingers do not let go
         Retreat
+
+SolveKpam does not know the arm: it fails INFEASIBLE (the spec), LOW_CONFIDENCE or EXHAUSTED (no
+such alternative), never UNREACHABLE, so no recovery guards it; whether an action is reachable
+shows in the carry, where the next solution along the free degree of freedom is tried, and when
+the spec has none (or all fail) the regrasp tries the next grasp candidate.
 
 Skills are looked up by registry name (``kpam_bt.skills``), so a plugin can add or replace
 one; a builder's ``skills=`` mapping overrides the registry per name (tests inject mocks).
@@ -51,9 +57,9 @@ class TreeOptions:
     """The shape of the pick-and-place tree. A ``max_*`` of 0 removes that recovery branch."""
 
     max_new_views: int = 3  # viewpoint recoveries per perception round
-    max_kpam_solutions: int = 2  # other kPAM solutions tried when the action is unreachable (before and after the grasp)
+    max_kpam_solutions: int = 2  # other kPAM solutions tried when the carry is unreachable
     max_next_grasps: int = 2  # next grasp candidates tried when a grasp is unreachable
-    max_regrasps: int = 2  # re-perceive-and-regrasp rounds after GRASP_FAILED / GRASP_LOST
+    max_regrasps: int = 2  # re-perceive-and-regrasp rounds after GRASP_FAILED / GRASP_LOST / UNREACHABLE
     reperceive: bool = True  # correct the action for how the object sits in the hand (fixed camera)
     single_view: bool = False  # one view: no fusion, no confidence check, no viewpoint recovery
 
@@ -87,14 +93,14 @@ def pick_and_place(name: str, options: TreeOptions, skills: SkillSource) -> Beha
             forget("Forget earlier clouds", keys.OBJECT_POINTS),
             forget("Start from the best kPAM solution", keys.KPAM_SOLUTION_INDEX),
             _perceive(options, skills),
-            _solve(options, skills),
+            skills.make("SolveKpam"),
             _grasp(options, skills),
             _carry(options, skills),
         ],
     )
     regrasp = recovery(
         "regrasp",
-        {ErrorCode.GRASP_FAILED, ErrorCode.GRASP_LOST},
+        {ErrorCode.GRASP_FAILED, ErrorCode.GRASP_LOST, ErrorCode.UNREACHABLE},
         [
             skills.make("Release", "Open gripper"),
             skills.make("Retreat", "Back off"),
@@ -124,15 +130,6 @@ def _perceive(options: TreeOptions, skills: SkillSource) -> Behaviour:
         "next viewpoint", {ErrorCode.LOW_CONFIDENCE, ErrorCode.NO_OBJECT}, [skills.make("MoveToViewpoint")]
     )
     return with_recoveries("Perception", look, [new_view], options.max_new_views)
-
-
-def _solve(options: TreeOptions, skills: SkillSource) -> Behaviour:
-    other_solution = recovery(
-        "next kPAM solution",
-        {ErrorCode.UNREACHABLE},
-        [next_alternative("Next kPAM solution", keys.KPAM_SOLUTION_INDEX)],
-    )
-    return with_recoveries("Solve kPAM", skills.make("SolveKpam"), [other_solution], options.max_kpam_solutions)
 
 
 def _grasp(options: TreeOptions, skills: SkillSource) -> Behaviour:

@@ -15,6 +15,10 @@ The pattern (Nav2's ``RecoveryNode`` + ``WouldA...RecoveryHelp error_code=...``)
 Everything is bounded: each RecoveryNode recovers at most ``max_recoveries`` times per entry,
 so a tree of them terminates. The error that made the tree fail stays on ``error``; a recovery
 that fired consumes it, so a later gate never reacts to a failure that was already handled.
+When a recovery's actions fail EXHAUSTED (its alternatives ran out: no other kPAM solution along
+a fixed degree of freedom), `RestoreCause` puts the error that triggered it back, with the
+exhaustion appended: the run fails for what went wrong (UNREACHABLE from Approach), not for the
+recovery that could not help, and an outer recovery can still react to it.
 """
 
 from __future__ import annotations
@@ -94,6 +98,27 @@ class RecordRecovery(Skill):
         self.reset_port(ERROR_KEY)
         self.feedback_message = f"{error.code.name} from {error.skill}"
         return Status.SUCCESS
+
+
+class RestoreCause(Skill):
+    """After a recovery's actions failed EXHAUSTED: put back the error that triggered the recovery, the
+    exhaustion appended to its message, and fail; any other failure of the actions stands as it is."""
+
+    INPUT_PORTS = {
+        RECOVERIES_KEY: PortInformation(tuple, required=False, description="the RecoveryRecords fired so far"),
+    }
+    OUTPUT_PORTS = {ERROR_KEY: ERROR_PORT}
+
+    def update(self) -> Status:
+        try:
+            error, cause = self.get_last_output(ERROR_KEY), self.get_input(RECOVERIES_KEY)[-1]
+        except (NoDataAvailable, IndexError):
+            return Status.FAILURE
+        if error.code is ErrorCode.EXHAUSTED:
+            message = f"{cause.message} ({cause.name}: {error.skill}: {error.message})"
+            self._set_output(ERROR_KEY, ErrorReport(cause.code, message, cause.skill))
+            self.feedback_message = f"{cause.code.name} from {cause.skill} stands"
+        return Status.FAILURE
 
 
 class Increment(Skill):
@@ -181,14 +206,20 @@ class RecoveryNode(Composite):
 def recovery(name: str, codes: Iterable[ErrorCode], actions: Sequence[Behaviour] = ()) -> Behaviour:
     """One recovery: runs only when the last error's code is in `codes`, is recorded, then does `actions`.
 
-    With no actions it is a plain retry of the main branch for those codes.
+    With no actions it is a plain retry of the main branch for those codes. When an action may fail
+    EXHAUSTED (it declares the code) and does, the triggering error is put back (`RestoreCause`).
     """
     codes = frozenset(codes)
     gate = ErrorCodeIn(
         " | ".join(sorted(code.name for code in codes)) + "?", config=ErrorCodeIn.Config(codes=codes)
     )
     note = RecordRecovery(f"Note {name}", config=RecordRecovery.Config(recovery=name))
-    return py_trees.composites.Sequence(name, memory=True, children=[gate, note, *actions])
+    if not any(ErrorCode.EXHAUSTED in getattr(type(action), "errors", ()) for action in actions):
+        return py_trees.composites.Sequence(name, memory=True, children=[gate, note, *actions])
+    act = actions[0] if len(actions) == 1 else py_trees.composites.Sequence(f"{name}: actions", memory=True, children=list(actions))
+    restore = RestoreCause(f"{name}: exhausted, the cause stands")
+    body = py_trees.composites.Selector(f"{name}: or the cause", memory=True, children=[act, restore])
+    return py_trees.composites.Sequence(name, memory=True, children=[gate, note, body])
 
 
 def with_recoveries(name: str, main: Behaviour, recoveries: Sequence[Behaviour], max_recoveries: int) -> Behaviour:
@@ -212,5 +243,5 @@ def forget(name: str, key: str) -> Behaviour:
     return Forget(name, remap={"value": key})
 
 
-PLUMBING: tuple[type[Skill], ...] = (ErrorCodeIn, RecordRecovery, Increment, Forget)
+PLUMBING: tuple[type[Skill], ...] = (ErrorCodeIn, RecordRecovery, RestoreCause, Increment, Forget)
 """The idioms' own nodes: part of every tree's structure, not skills a run reports timings for."""

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from kpam_bt.errors import AssetError
+from kpam_bt.eval.trial import trial_asset
 from kpam_bt.perception.pointcloud import backproject
-from kpam_bt.registry import load, registrations
+from kpam_bt.registry import registrations
 from kpam_bt.task import Task, load_task
 from kpam_bt.viz.recorder import Recorder
 from kpam_bt.world.cell import CAMERA_NAMES, Cell
-from kpam_bt.world.objects.asset import ObjectAsset, load_asset
+from kpam_bt.world.objects.asset import ObjectAsset
 
 
 def category_keypoints() -> dict[str, tuple[str, ...]]:
@@ -50,15 +50,7 @@ def main(args: argparse.Namespace) -> int:
     task = load_task(args.task)
     rerun_path = Path(args.rerun_path)
     with tempfile.TemporaryDirectory(prefix="kpam_bt_scene_") as scratch:
-        if args.object_dir:
-            asset = load_asset(args.object_dir)
-            if asset.category != task.category:
-                raise AssetError(
-                    f"{Path(args.object_dir) / 'object.yaml'}: category: '{asset.category}' does not fit task "
-                    f"'{task.name}', whose category is '{task.category}'"
-                )
-        else:
-            asset = load_asset(load("category", task.category).generate("test", args.seed, Path(scratch)))
+        asset = trial_asset(task, args.seed, args.object_dir or None, Path(scratch))
         record_scene(task, asset, args.seed, rerun_path)
     print(f"kpam-bt scene: wrote {rerun_path} ({task.name}, {asset.name}, seed {args.seed})")
     return 0
