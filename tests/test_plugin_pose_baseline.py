@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from kpam_bt import registry
 from kpam_bt.kpam.problem import build_problem
 from kpam_bt.kpam.solver import KpamSolution, solve_problem
+from kpam_bt.kpam.spec import PointToPoint
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Resources, Skill
 from kpam_bt.skills.codes import ErrorCode
@@ -35,7 +36,10 @@ from kpam_bt_pose_baseline.trees import SkillSwapTree
 DISTRIBUTION = "kpam-bt-pose-baseline"
 SKILLS = ("PoseBaselineAction", "PoseBaselineActionScaled")
 TREES = tuple(f"{task}_pose{suffix}" for task in ("mug_on_rack", "mug_on_shelf", "shoe_on_rack") for suffix in ("", "_scaled"))
-PEG_TARGET_P = np.array([0.06, 0.0, 0.0])  # mug_on_rack.yaml: handle_center's target in rack/peg_base
+PEG_TARGET_P = np.array(  # mug_on_rack.yaml: handle_center's target in rack/peg_base
+    next(t.target for t in load_task("mug_on_rack").kpam.terms if isinstance(t, PointToPoint) and t.keypoint == "handle_center"),
+    dtype=float,
+)
 
 
 @pytest.fixture(autouse=True)

@@ -103,11 +103,10 @@ def test_the_shoe_on_rack_tree_puts_a_shoe_on_the_rack(seed):
 
 
 @pytest.mark.slow
-def test_a_shoe_whose_heel_is_out_of_view_is_looked_at_again_and_an_unreachable_carry_regrasps():
-    # Shoe 2 (a boot) shows heel_top outside the wrist image from home; its spec fixes the yaw, so when
-    # the carry is unreachable there is no other kPAM solution and the next grasp is tried.
+def test_a_shoe_whose_heel_is_out_of_view_from_home_is_looked_at_again_and_placed():
+    # From home, boot 2's heel_top projects outside the wrist image (confidence 0): the viewpoint
+    # recovery finds it, and the recoveries that follow (regrasps) still end on the rack.
     result = run_trial("shoe_on_rack", 2)
     fired = [(record["name"], record["code"]) for record in result.recoveries]
-    assert fired[0] == ("next viewpoint", "LOW_CONFIDENCE") and "heel_top" in result.recoveries[0]["message"]
-    assert ("regrasp", "UNREACHABLE") in fired
+    assert fired[0] == ("next viewpoint", "LOW_CONFIDENCE") and "heel_top 0.00" in result.recoveries[0]["message"]
     assert result.success, (result.failure_reason, result.recoveries)

@@ -24,6 +24,7 @@ from py_trees.common import Status
 from py_trees.ports import PortInformation
 
 from kpam_bt.errors import UserInputError
+from kpam_bt.kpam.solution import KpamSolution
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
@@ -66,7 +67,7 @@ class PoseBaselineAction(Skill):
     }
     OUTPUT_PORTS = {
         keys.KPAM_SOLUTION: PortInformation(
-            object, description="the action: a PoseBaselineSolution, a KpamSolution with the pose fit behind it"
+            KpamSolution, description="the action: a PoseBaselineSolution, a KpamSolution with the pose fit behind it"
         )
     }
     errors = frozenset({ErrorCode.LOW_CONFIDENCE, ErrorCode.EXHAUSTED})
