@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from kpam_bt.cli import main
+from kpam_bt.task import load_task
 from kpam_bt.kpam.sampling import random_keypoints_W
 from kpam_bt.transforms import transform_points
 from kpam_bt.world.layout import fixture_frames
@@ -33,7 +34,8 @@ def test_solve_task_file_prints_json_last(tmp_path, capsys):
     assert set(result) == {"status", "T_action", "cost", "max_violation", "iterations", "solve_ms"}
     assert result["status"] == "optimal" and result["max_violation"] <= 1e-6 and result["solve_ms"] > 0
     T = np.array(result["T_action"])
-    expected = transform_points(fixture_frames()["rack/peg_base"], [0.06, 0.0, 0.0])
+    peg = load_task("mug_on_rack").kpam.constraints[0]  # handle_center on the peg, in rack/peg_base
+    expected = transform_points(fixture_frames()[peg.frame], peg.target)
     np.testing.assert_allclose(transform_points(T, keypoints["handle_center"]), expected, atol=1e-8)
 
 

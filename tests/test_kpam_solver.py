@@ -142,7 +142,8 @@ def test_moving_a_fixture_moves_the_target():
     layout = CellLayout(rack=RackLayout(post_xy=(0.30, 0.50), yaw_rad=-2.0))
     frames = fixture_frames(layout)
     solution = solve_kpam(task.kpam, keypoints, frames=frames)
-    expected = transform_points(frames["rack/peg_base"], np.array([0.06, 0.0, 0.0]))
+    peg = task.kpam.constraints[0]  # handle_center on the peg
+    expected = transform_points(frames[peg.frame], np.array(peg.target))
     np.testing.assert_allclose(transform_points(solution.T_action, keypoints["handle_center"]), expected, atol=1e-9)
 
 
@@ -208,7 +209,7 @@ def test_mug_on_rack_hangs_the_mug_as_it_would_hang():
         keypoints = moved(X_WO, keypoints_O)
         solution = solve_problem(problem, keypoints)
         placed = moved(solution.T_action, keypoints)
-        np.testing.assert_allclose(placed["handle_center"], transform_points(X_WP, [0.06, 0.0, 0.0]), atol=1e-9)
+        np.testing.assert_allclose(placed["handle_center"], transform_points(X_WP, task.kpam.constraints[0].target), atol=1e-9)
         axis = placed["top_center"] - placed["bottom_center"]
         axis /= np.linalg.norm(axis)
         assert abs(axis[2]) < 0.35  # roughly horizontal
