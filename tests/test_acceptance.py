@@ -1,6 +1,9 @@
 """Issue 4's acceptance, measured in physics: the scripted pick-and-place (ground-truth keypoints,
 the kPAM solver, grasps planned on the wrist camera's cloud) on 10 fixed test-split instances per
-task, each judged by the task's physics judge. At least 9 of 10 must succeed per task."""
+task, each judged by the task's physics judge. At least 9 of 10 must succeed per task, and a shoe
+the judge accepts must also lie where the hand put it: its keypoints less than SHOE_SHIFT_M from
+the place pose after release, retreat and settling (a shoe dragged round on the rack by fingers
+that did not let go still rests on it, sole down, and the judge has no tolerance on where)."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ from kpam_bt.manipulation.scripted import scripted_pick_and_place
 
 SEEDS = tuple(range(10))
 REQUIRED_SUCCESSES = 9
+SHOE_SHIFT_M = 0.05
 
 
 @pytest.mark.slow
@@ -23,3 +27,7 @@ def test_scripted_pick_and_place_succeeds_on_nine_of_ten_test_instances(task):
     successes = sum(o.success for o in outcomes)
     failures = [(o.seed, o.stage_failed, o.reason) for o in outcomes if not o.success]
     assert successes >= REQUIRED_SUCCESSES, f"{task}: {successes}/{len(SEEDS)} succeeded; failures: {failures}"
+    if task == "shoe_on_rack":
+        shifts_m = {o.seed: o.metrics["release_shift_m"] for o in outcomes if o.success}
+        moved = [(seed, round(shift_m, 3)) for seed, shift_m in shifts_m.items() if shift_m >= SHOE_SHIFT_M]
+        assert not moved, f"shoes moved off the place pose after release (seed, m): {moved}"

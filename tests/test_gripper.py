@@ -120,7 +120,7 @@ def test_a_lifted_box_stays_held_while_the_arm_moves_and_drops_when_opened(cell)
     assert p.getBasePositionAndOrientation(box, physicsClientId=cell.client)[0][2] < 0.1  # fell to the table
 
 
-def test_opening_drops_the_grip_contacts_and_their_anchors_and_closing_grips_anew(cell):
+def test_opening_drops_the_grip_contacts_and_new_ones_form_where_the_fingers_touch(cell):
     box = _box_between_fingers(cell)
     gripper = Gripper(cell.robot)
     gripper.close(40.0)
@@ -130,8 +130,8 @@ def test_opening_drops_the_grip_contacts_and_their_anchors_and_closing_grips_ane
         return len(p.getContactPoints(cell.robot.body, box, physicsClientId=cell.client))
 
     assert finger_contacts() > 0
-    # Letting go drops the contact points pybullet kept from the grip (and their friction anchors) ...
-    cell.robot.anchor_finger_friction(False)
+    # Letting go drops the (anchored) contact points pybullet kept from the grip ...
+    cell.robot.drop_finger_contacts()
     assert finger_contacts() == 0
     # ... and the fingers, still squeezing, touch the box again at the next step: where they really touch.
     cell.step(1)

@@ -194,3 +194,16 @@ def test_the_held_object_moves_rigidly_and_its_proxy_is_checked_against_the_cell
     assert not hits.collision_free
     assert any(c.link == "attached" for c in hits.collisions)
     assert p.getNumConstraints(physicsClientId=cell.client) == 1  # the finger coupling, from Robot.load
+
+
+def test_the_acceptance_instance_is_the_seed_th_with_the_tag(tmp_path):
+    from kpam_bt.errors import UserInputError
+    from kpam_bt.manipulation.scripted import acceptance_instance
+    from kpam_bt.task import load_task
+
+    rack, shelf = load_task("mug_on_rack"), load_task("mug_on_shelf")
+    assert acceptance_instance(shelf, 4, tmp_path).name == "mug_test_0004"  # every instance
+    assert acceptance_instance(rack, 4, tmp_path).name == "mug_test_0005"  # regular mugs only: index 4 is small
+    assert acceptance_instance(rack, 0, tmp_path, tag="small").name == "mug_test_0004"
+    with pytest.raises(UserInputError, match="tagged 'espresso'"):
+        acceptance_instance(rack, 0, tmp_path, tag="espresso", max_index=6)

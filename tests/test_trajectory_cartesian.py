@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from kpam_bt.motion.cartesian import CartesianPathError, approach_pose, interpolate_line, plan_cartesian_line
+from kpam_bt.motion.cartesian import CartesianConfig, CartesianPathError, approach_pose, interpolate_line, plan_cartesian_line
 from kpam_bt.motion.execution import ExecutionState, TrajectoryExecution
 from kpam_bt.motion.kinematics import TOOL_FRAME, X_HT, panda_model
 from kpam_bt.motion.trajectory import panda_speed_limits, trajectory_along_path
@@ -68,3 +68,21 @@ def test_an_unreachable_line_is_refused_at_the_first_bad_waypoint():
     with pytest.raises(CartesianPathError, match="waypoint") as refused:
         plan_cartesian_line(X_start, X_goal, q_start)
     assert 0 < refused.value.waypoint < 200
+
+
+def test_a_fast_but_continuous_stretch_near_the_wrist_singularity_is_followed_in_halved_steps():
+    # Joint 6 at 0.02 rad (the wrist nearly straight): 5 mm steps of this line make a joint move
+    # more than the jump limit, halved steps do not; the tool stays on the line all along.
+    panda = panda_model()
+    q_start = np.array([0.4549, -0.1779, 0.4419, -2.6938, -0.3404, 0.02, 1.0966])
+    X_start = panda.fk(q_start, TOOL_FRAME)
+    X_goal = X_start.copy()
+    X_goal[:3, 3] += [-0.0141, -0.0309, 0.0367]
+    with pytest.raises(CartesianPathError, match="jumps"):
+        plan_cartesian_line(X_start, X_goal, q_start, TOOL_FRAME, CartesianConfig(max_subdivisions=0))
+    path = plan_cartesian_line(X_start, X_goal, q_start, TOOL_FRAME, CartesianConfig(max_subdivisions=2))
+    assert len(path.q) > len(interpolate_line(X_start, X_goal))  # extra waypoints where steps were halved
+    assert np.max(np.abs(np.diff(path.q, axis=0))) <= CartesianConfig().max_joint_jump_rad
+    for q in path.q:
+        assert _distance_to_segment(panda.fk(q, TOOL_FRAME)[:3, 3], X_start[:3, 3], X_goal[:3, 3]) < 1e-4
+    assert np.allclose(panda.fk(path.q[-1], TOOL_FRAME), X_goal, atol=1e-4)

@@ -162,7 +162,8 @@ def placeable(
     grasp X_WG and the pre-place pose T_approach X_WG, and the arm can follow the straight lines from
     there to the place pose T_action X_WG and on by each displacement `retreats_W(X_WT_place)`
     gives (world vectors [m]) -- the lines `place_along` and `retreat` will move along -- with the arm clear of
-    the cell all along those lines (an elbow can dip to the table midway along a line whose ends are clear)."""
+    the cell along those lines, at their waypoints (an elbow can dip to the table midway along a line
+    whose ends are clear)."""
     cartesian = toolbox.config.planner.cartesian
     _ignore_object = (Allowance("object"),)  # it will be in the hand, not where it stands now
 

@@ -7,9 +7,9 @@ the motors keep squeezing while the arm moves (the arm's execution never command
 The fingers stay symmetric through the gear constraint `Robot.load` adds (the URDF's mimic joint),
 and they do not collide with each other, so closing on nothing closes them fully.
 
-Closing anchors the pads' friction (the grip does not creep under load); opening first lets go of
-every finger contact and its anchor (`Robot.anchor_finger_friction`), so released fingers come
-away from the object instead of staying glued to it by contacts pybullet kept from the grip.
+Opening first drops every contact point the fingers hold (`Robot.drop_finger_contacts`), so released
+fingers come away from the object instead of staying glued to it by anchored contacts pybullet kept
+from the grip.
 
 A grasp is detected from two measurements: the opening is neither fully closed nor at the width the
 hand was opened to (something stopped the fingers), and both finger links touch the object. A 3 mm
@@ -81,7 +81,7 @@ class Gripper:
         """Start opening (or closing) to width_m, 0 to 0.08 m, each finger pushing with at most force_N
         (default: the config's open force)."""
         self._opened_to_m = float(np.clip(width_m, 0.0, 2 * FINGER_MAX_OPENING_M))
-        self.robot.anchor_finger_friction(False)
+        self.robot.drop_finger_contacts()
         self.robot.command_gripper(self._opened_to_m, self.config.open_force_N if force_N is None else force_N)
         self._start_motion()
 
@@ -93,7 +93,6 @@ class Gripper:
 
     def close(self, force_N: float | None = None) -> None:
         """Start closing, each finger pushing with at most force_N (default: the config's)."""
-        self.robot.anchor_finger_friction(True)
         self.robot.command_gripper(0.0, self.config.close_force_N if force_N is None else force_N)
         self._start_motion()
 

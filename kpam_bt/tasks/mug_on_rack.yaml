@@ -6,13 +6,13 @@
 # a mug settles with the top of its handle's opening on the peg and its centre of mass straight
 # below that contact; a nominal mug's centre of mass is 1 cm below the handle (0.4 of its height:
 # a thick bottom, an open top) and 7 cm in from the opening's far side, so its heavier bottom dips
-# by atan(1/7) = 8 degrees (the median over train mugs 0-29 is 8.5). The handle goes 4 cm out
-# along the peg, near where mugs come to rest: the rack's friction (0.4 x 0.9) only just holds a
-# mug on a 20 degree peg, so one hung further out slides down towards the post. Let go at this
-# pose (train mugs 0-7, no robot), a mug drops onto the top of its handle's opening and slides:
-# its keypoints move 1-3 cm and its axis turns 0-12 degrees; from a horizontal axis 6 cm out they
-# moved 2-5 cm and turned 4-21 degrees. In rack/peg_base +x is the peg axis (tilted 20 degrees
-# up), +z is up-and-back, +y is horizontal.
+# by atan(1/7) = 8 degrees (the median over train mugs 0-29 is 8.5). The rack's friction
+# (0.4 x 0.9) only just holds a mug on a 20 degree peg, so a released mug also slides down the
+# peg towards the post, to rest with its handle 3-4.5 cm out. Let go at this pose (train mugs 0-7,
+# no robot), a mug's keypoints move 2-4 cm and its axis turns 2-16 degrees; from the horizontal
+# axis 6 cm out they moved 3-5 cm and turned 4-21 degrees. Hung 4 cm out, they moved 1-3 cm, but
+# the retreat from there passes configurations where the arm's IK jumps (2 of 8 test trials).
+# In rack/peg_base +x is the peg axis (tilted 20 degrees up), +z is up-and-back, +y is horizontal.
 name: mug_on_rack
 category: mug
 tree: mug_on_rack

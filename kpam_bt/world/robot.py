@@ -19,8 +19,8 @@ The URDF's mimic joint (the right finger follows the left) is made real with a g
 between the fingers, added on load, so they stay symmetric about the hand and a gripped object
 cannot drift along the closing axis.
 
-The finger pads carry the URDF's friction anchors (``<friction_anchor/>``) while they grip, and drop
-them, with their contact points, when the hand lets go (`anchor_finger_friction`): see there why.
+The finger pads keep the URDF's friction anchors (``<friction_anchor/>``: a grip does not creep),
+and the hand drops the contact points they hold when it lets go (`drop_finger_contacts`: see there why).
 """
 
 from __future__ import annotations
@@ -143,25 +143,21 @@ class Robot:
             physicsClientId=self.client,
         )
 
-    def anchor_finger_friction(self, anchored: bool) -> None:
-        """Switch the finger pads' friction anchors on (gripping) or off (letting go).
+    def drop_finger_contacts(self) -> None:
+        """Forget every contact point the fingers have now (the hand is about to let go).
 
-        Anchored, a pad contact keeps the point where it formed for its friction, so a gripped object
-        does not creep in the hand: without anchors a heel-pinched shoe slides up to 10 cm in the hand
-        between grasp and place (measured over test shoes 0-29). But pybullet keeps such a point, with
-        the normal it had when it formed, for as long as the finger does not slide past the
-        contact-breaking threshold, and a finger opening straight along that stale normal is pushed
-        back by it: the fingers stay glued to the released object at the full opening force, and the
-        retreat drags it (measured: mugs pulled off their peg, shoes lifted off or turned 20 cm on the
-        rack). The setting applies to contact points as they form, so switching it either way also
-        drops every contact point the fingers have now (their collision pairs are switched off for one
-        collision pass, then back on) and new ones form at once where the geometry really touches:
-        points formed unanchored while the open fingers brushed the object would otherwise carry the
-        grip (a shoe then slides 8 cm in the hand), and anchored ones would outlive the release.
+        The pads' friction anchors (the URDF's ``<friction_anchor/>``) keep a contact point where it
+        formed, so a gripped object does not creep in the hand (without them a heel-pinched shoe
+        slides up to 10 cm in the hand between grasp and place, measured over test shoes 0-29). But
+        pybullet keeps such a point, with the normal it had when it formed, for as long as the finger
+        does not slide past the contact-breaking threshold, and a finger opening straight along that
+        stale normal is pushed back by it: the fingers stay glued to the released object at the full
+        opening force and the retreat drags it (measured: mugs pulled off their peg, shoes lifted off
+        or turned 20 cm on the rack). So the fingers' collision pairs are switched off for one
+        collision pass, which drops their contact points, then back on: new (anchored) points form
+        at the next step where the geometry really touches.
         """
         client = self.client
-        for finger in FINGER_JOINTS:
-            p.changeDynamics(self.body, finger, frictionAnchor=int(anchored), physicsClientId=client)
         pairs = [
             (other, link, finger)
             for other in (p.getBodyUniqueId(i, physicsClientId=client) for i in range(p.getNumBodies(physicsClientId=client)))
