@@ -40,6 +40,12 @@ def instance_name(category: str, split: Split, index: int) -> str:
     return f"{category}_{split}_{index:04d}"
 
 
+def sampled_instance(category: str, split: Split, index: int, sample_params: Any, build: Any) -> GeneratedInstance:
+    """Instance `index` of `split`: parameters from `sample_params`, a colour from its own seed stream, its name."""
+    color = random_color(instance_rng(f"{category}/color", split, index))
+    return build(sample_params(split, index), instance_name(category, split, index), color)
+
+
 def random_color(rng: np.random.Generator) -> tuple[float, float, float, float]:
     """An RGBA colour, opaque, from a broad range of hues, saturations and values."""
     r, g, b = colorsys.hsv_to_rgb(rng.uniform(0.0, 1.0), rng.uniform(0.0, 0.85), rng.uniform(0.25, 0.95))

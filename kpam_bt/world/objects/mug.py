@@ -30,7 +30,7 @@ import numpy as np
 import trimesh
 
 from kpam_bt.world.objects.category import Category, Split
-from kpam_bt.world.objects.instance import GeneratedInstance, instance_name, instance_rng, random_color, write_instance
+from kpam_bt.world.objects.instance import GeneratedInstance, instance_rng, sampled_instance, write_instance
 from kpam_bt.world.objects.pieces import hull
 
 KEYPOINT_NAMES = ("top_center", "bottom_center", "handle_center")
@@ -261,9 +261,7 @@ def build(params: MugParams, name: str, color: tuple[float, float, float, float]
 
 def make(split: Split, index: int) -> GeneratedInstance:
     """Mug `index` of `split`, in memory."""
-    params = sample_params(split, index)
-    color = random_color(instance_rng("mug/color", split, index))
-    return build(params, instance_name("mug", split, index), color)
+    return sampled_instance("mug", split, index, sample_params, build)
 
 
 def generate(split: Split, index: int, out_dir: Path) -> Path:

@@ -31,7 +31,7 @@ import trimesh
 from scipy.interpolate import PchipInterpolator
 
 from kpam_bt.world.objects.category import Category, Split
-from kpam_bt.world.objects.instance import GeneratedInstance, instance_name, instance_rng, random_color, write_instance
+from kpam_bt.world.objects.instance import GeneratedInstance, instance_rng, sampled_instance, write_instance
 from kpam_bt.world.objects.pieces import hull
 
 KEYPOINT_NAMES = ("toe_bottom", "ball_bottom", "arch_bottom", "heel_bottom", "heel_top", "toe_top")
@@ -294,9 +294,7 @@ def build(params: ShoeParams, name: str, color: tuple[float, float, float, float
 
 def make(split: Split, index: int) -> GeneratedInstance:
     """Shoe `index` of `split`, in memory."""
-    params = sample_params(split, index)
-    color = random_color(instance_rng("shoe/color", split, index))
-    return build(params, instance_name("shoe", split, index), color)
+    return sampled_instance("shoe", split, index, sample_params, build)
 
 
 def generate(split: Split, index: int, out_dir: Path) -> Path:
