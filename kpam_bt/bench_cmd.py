@@ -10,6 +10,7 @@ BENCHMARKS = {
     "ik": "kpam_bt.motion.bench",
     "cell": "kpam_bt.world.bench",
     "trial": "kpam_bt.eval.bench",
+    "perception": "kpam_bt.perception.bench",
 }
 
 

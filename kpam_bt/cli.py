@@ -17,6 +17,11 @@ from collections.abc import Sequence
 from kpam_bt.errors import UserInputError
 
 TASKS_HELP = "a shipped task name (mug_on_shelf, mug_on_rack, shoe_on_rack) or a task YAML file"
+PERCEPTION_STAGES = ("learned", "oracle")
+PERCEPTION_HELP = (
+    "learned: the shipped segmentation and keypoint networks (default); oracle: an ablation that READS GROUND-TRUTH "
+    "keypoints through the camera (the upper bound), with the geometric segmenter"
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -52,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--object", dest="object_dir", help="an object asset directory (object.yaml)")
     run.add_argument("--rerun", dest="rerun_path", help="write a recording of the trial to this .rrd file")
     run.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
+    run.add_argument("--perception", choices=PERCEPTION_STAGES, default="learned", help=PERCEPTION_HELP)
     run.set_defaults(run=_handler("kpam_bt.eval.trial_cmd:main"))
 
     evaluate = commands.add_parser("eval", help="run a campaign of trials and report success rates")
@@ -62,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--objects", dest="objects_dir", help="a folder of object asset directories")
     evaluate.add_argument("--out", dest="out_dir", default="runs/eval")
     evaluate.add_argument("--json", action="store_true")
+    evaluate.add_argument("--perception", choices=PERCEPTION_STAGES, action="append", dest="perception", help=PERCEPTION_HELP + " (repeatable: stages side by side)")
     evaluate.set_defaults(run=_handler("kpam_bt.eval.campaign_cmd:main"))
 
     solve = commands.add_parser("solve", help="solve a kPAM spec for T_action given world-frame keypoints")
@@ -72,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     solve.set_defaults(run=_handler("kpam_bt.kpam.solve_cmd:main"))
 
     bench = commands.add_parser("bench", help="benchmarks: medians and ratios measured side by side")
-    bench.add_argument("which", choices=["solver", "ik", "cell", "trial"])
+    bench.add_argument("which", choices=["solver", "ik", "cell", "trial", "perception"])
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--count", type=int, help="problems per benchmark (default: the benchmark's own)")
     bench.add_argument("--seed", type=int, default=0)
@@ -95,6 +102,27 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--out", dest="out_dir", required=True)
     generate.add_argument("--start", type=int, default=0, help="index of the first instance")
     generate.set_defaults(run=_handler("kpam_bt.world.objects.generate_cmd:main"))
+
+    data = commands.add_parser("data", help="labelled RGB-D training data for the perception networks")
+    data_commands = data.add_subparsers(dest="data_command", required=True, parser_class=_Parser)
+    frames = data_commands.add_parser("generate", help="render labelled frames in the cell (shards + manifest)")
+    frames.add_argument("category")
+    frames.add_argument("--split", choices=["train", "test"], default="train")
+    frames.add_argument("--count", type=int, required=True, help="frames to render")
+    frames.add_argument("--out", dest="out_dir", required=True, help="the dataset folder (resumed if it holds this run)")
+    frames.add_argument("--seed", type=int, default=0)
+    frames.add_argument("--workers", type=int, default=1)
+    frames.set_defaults(run=_handler("kpam_bt.perception.data.generate_cmd:main"))
+
+    train = commands.add_parser("train", help="train a perception network from scratch on generated data")
+    train.add_argument("kind", choices=["segmentation", "keypoints"])
+    train.add_argument("--category", help="the object category (keypoints; segmentation serves every category given)")
+    train.add_argument("--data", dest="data_dirs", action="append", required=True, help="a dataset folder (repeatable)")
+    train.add_argument("--out", dest="out_path", required=True, help="the checkpoint to write (.pt; its card beside it)")
+    train.add_argument("--head", choices=["votes", "mankey"], default="votes", help="keypoints: 3D votes with confidence, or the mankey baseline")
+    train.add_argument("--minutes", type=float, help="wall-clock training budget (default: the kind's own)")
+    train.add_argument("--seed", type=int, default=0)
+    train.set_defaults(run=_handler("kpam_bt.perception.learned.train_cmd:main"))
     return parser
 
 
