@@ -23,6 +23,8 @@ class KeypointEstimate:
     confidence: (N,) in [0, 1]; 0 means unseen, 1 fully visible and in range. source: what
     produced it (``oracle``, ``network``, ``fused``...). camera: the camera name, or the names of
     the fused cameras joined by ``+``. X_WC: the camera pose at capture (4x4), None when fused.
+    covariance_W: (N, 3, 3) [m^2] the predicted covariance of each position in the world frame, from
+    a detector that predicts one (None otherwise); NaN rows where the keypoint is unseen.
     The arrays are copied and made read-only.
     """
 
@@ -32,6 +34,7 @@ class KeypointEstimate:
     source: str
     camera: str
     X_WC: np.ndarray | None = None
+    covariance_W: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         names = tuple(self.names)
@@ -55,6 +58,13 @@ class KeypointEstimate:
             X_WC = np.array(self.X_WC, dtype=float)
             X_WC.flags.writeable = False
             object.__setattr__(self, "X_WC", X_WC)
+        if self.covariance_W is not None:
+            covariance_W = np.array(self.covariance_W, dtype=float)
+            if covariance_W.shape != (len(names), 3, 3):
+                raise ValueError(f"{len(names)} names but covariance_W {covariance_W.shape}")
+            covariance_W[confidence == 0] = np.nan
+            covariance_W.flags.writeable = False
+            object.__setattr__(self, "covariance_W", covariance_W)
 
     def index(self, name: str) -> int:
         """The row of keypoint `name`; an unknown name lists the known ones."""
