@@ -150,17 +150,49 @@ def test_solve_kpam_refuses_keypoints_it_never_saw():
     assert get("error").code == ErrorCode.LOW_CONFIDENCE and "handle_center" in get("error").message
 
 
+def test_solve_kpam_refuses_keypoints_below_its_threshold_and_notes_what_it_acted_on():
+    task = load_task("mug_on_rack")
+    truth = mug_at(make_X(rot_z(0.7), [0.5, 0.05, 0.0]))
+    put(keys.KEYPOINTS, estimate(truth, {"handle_center": 0.2}))
+    solve = registry.load("skill", "SolveKpam")()
+    assert tick(solve, Resources(task=task)) == Status.FAILURE
+    error = get("error")
+    assert error.code == ErrorCode.LOW_CONFIDENCE and "below 0.25: handle_center 0.20" in error.message
+    Blackboard.clear()
+    lenient = registry.load("skill", "SolveKpam")(config=type(solve.config)(min_confidence=0.1))
+    put(keys.KEYPOINTS, estimate(truth, {"handle_center": 0.2}))
+    assert tick(lenient, Resources(task=task)) == Status.SUCCESS
+    (noted,) = get(keys.PERCEPTION_LOG)
+    assert noted.moment == "first" and noted.skill == "SolveKpam" and noted.confidence["handle_center"] == 0.2
+    assert all(np.allclose(noted.keypoints_W[name], p_W) for name, p_W in truth.items())
+    put(keys.KPAM_SOLUTION_INDEX, 1)  # another solution acts on the same keypoints: not a new detection
+    lenient.tick_once()
+    assert len(get(keys.PERCEPTION_LOG)) == 1
+
+
+def test_plan_grasp_refuses_a_handle_below_its_threshold(mug_cells):
+    task = load_task("mug_on_rack")
+    resources = Resources(task=task, cell=mug_cells[2].cell, extras={"toolbox": object()})  # refused before planning
+    put(keys.KEYPOINTS, estimate(mug_at(make_X(p=[0.5, 0.05, 0.0])), {"handle_center": 0.1}))
+    plan = registry.load("skill", "PlanGrasp")()
+    assert tick(plan, resources) == Status.FAILURE
+    error = get("error")
+    assert error.code == ErrorCode.LOW_CONFIDENCE and "below 0.25: handle_center 0.10" in error.message
+
+
 @pytest.fixture(scope="module")
 def mug_cells(tmp_path_factory):
-    """Two cells of mug_on_rack with test mugs 2 and 3 dropped as their trials drop them (seeds 2 and 3)."""
+    """Two cells of mug_on_rack with test mugs 2 and 3 dropped as their trials drop them (seeds 2 and 3), on the
+    oracle perception stage (these tests assert what the oracle measures)."""
     from kpam_bt.eval.trial import ground_truth_keypoints, trial_asset, trial_cell
-    from kpam_bt.skills.perception_stage import ORACLE_GROUND_TRUTH
+    from kpam_bt.skills.perception_stage import ORACLE_GROUND_TRUTH, PERCEPTION_STAGE
 
     task = load_task("mug_on_rack")
     cells = {}
     for seed in (2, 3):
         cell = trial_cell(task, trial_asset(task, seed, None, tmp_path_factory.mktemp("mug")), seed)
-        cells[seed] = Resources(task=task, cell=cell, extras={ORACLE_GROUND_TRUTH: ground_truth_keypoints(cell)})
+        extras = {ORACLE_GROUND_TRUTH: ground_truth_keypoints(cell), PERCEPTION_STAGE: "oracle"}
+        cells[seed] = Resources(task=task, cell=cell, extras=extras)
     yield cells
     for resources in cells.values():
         resources.cell.close()

@@ -117,7 +117,10 @@ def test_each_recovery_fires_on_its_error_code_and_the_trial_still_succeeds(skil
 
 @pytest.mark.parametrize(
     ("skill", "code"),
-    [("SolveKpam", E.INFEASIBLE), ("PlanGrasp", E.NO_GRASP), ("Place", E.COLLISION), ("Grasp", E.TIMEOUT)],
+    [
+        ("SolveKpam", E.INFEASIBLE), ("PlanGrasp", E.NO_GRASP), ("Place", E.COLLISION), ("Grasp", E.TIMEOUT),
+        ("SolveKpam", E.LOW_CONFIDENCE), ("PlanGrasp", E.LOW_CONFIDENCE),  # below their own thresholds: no view helps now
+    ],
 )
 def test_a_code_no_recovery_handles_fails_the_trial_with_its_reason_and_no_recovery(skill, code):
     log: list = []

@@ -1,7 +1,8 @@
 """`kpam-bt run` and the trial runner: bad input exits 2 with one line; whole trials end to end (slow).
 
 The end-to-end trials run the real trees in the simulator and are judged in physics; each one
-takes 10 to 30 s on one core.
+takes 10 to 30 s on one core. Those that assert what the oracle stage measures (a hidden handle's
+visibility) run on it; those on the learned stage skip until the shipped networks exist.
 """
 
 from __future__ import annotations
@@ -9,13 +10,14 @@ from __future__ import annotations
 import json
 
 import pytest
+from test_perception_stage import requires_models
 from test_trees_mocks import clean_blackboard  # noqa: F401 - autouse
 
 from kpam_bt import registry
 from kpam_bt.cli import main
 from kpam_bt.eval.trial import run_trial
 
-RUN_KEYS = {"task", "seed", "tree", "object", "success", "failure_reason", "metrics", "timings", "recoveries"}
+RUN_KEYS = {"task", "seed", "tree", "object", "success", "failure_reason", "metrics", "timings", "recoveries", "perception"}
 
 
 @pytest.mark.parametrize(
@@ -39,35 +41,67 @@ def test_an_object_of_another_category_exits_2(tmp_path, capsys):
     assert "category: 'shoe' does not fit task 'mug_on_shelf', whose category is 'mug'" in err
 
 
-@pytest.mark.slow
-def test_run_json_and_the_recording_of_a_successful_trial(tmp_path, capsys):
+RECORDED = [
+    "world/robot/panda_hand", "world/objects/mug_test_0002", "world/cameras/wrist", "world/cameras/fixed/rgb",
+    "world/cameras/wrist/mask", "world/cameras/fixed/mask", "world/perception/wrist_view", "world/perception/fixed_in_hand",
+    "world/kpam/targets", "world/kpam/T_action", "world/plan/grasp", "world/plan/pregrasp", "world/plan/approach",
+    "bt/status", "metrics/kpam/cost",
+]
+NETWORK_VIEW = ["perception/wrist_view/crop", "perception/wrist_view/crop_mask", "perception/fixed_in_hand/crop"]
+
+
+def run_json_and_recording(stage: str, tmp_path, capsys) -> tuple[dict, dict]:
+    """`kpam-bt run mug_on_shelf --seed 2 --perception STAGE --rerun ... --json`: the run JSON and the recording's
+    entities, after checking what every successful trial must show."""
     from kpam_bt.viz.rrd import contents, verify
 
     path = tmp_path / "trial.rrd"
-    assert main(["run", "mug_on_shelf", "--seed", "2", "--rerun", str(path), "--json"]) == 0
+    assert main(["run", "mug_on_shelf", "--seed", "2", "--perception", stage, "--rerun", str(path), "--json"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert RUN_KEYS <= set(result)
     assert result["success"] is True and result["failure_reason"] is None, result["failure_reason"]
     assert result["object"] == "mug_test_0002" and result["tree"] == "mug_on_shelf"
     assert result["metrics"]["bottom_center_error_m"] < 0.05 and result["timings"]["sim_time_s"] > 5.0
+    perception = result["perception"]
+    assert perception["stage"] == stage
+    assert perception["first"]["skill"] == "SolveKpam" and perception["reperceived"]["skill"] == "RePerceive"
+    assert set(perception["first"]["keypoint_error_mm"]) == {"top_center", "bottom_center", "handle_center"}
     verify(path)
     entities = contents(path)
-    expected = [
-        "world/robot/panda_hand", "world/objects/mug_test_0002", "world/cameras/wrist", "world/cameras/fixed/rgb",
-        "world/perception/wrist_view", "world/perception/fixed_in_hand", "world/kpam/targets", "world/kpam/T_action",
-        "world/plan/grasp", "world/plan/pregrasp", "world/plan/approach", "world/plan/grasp", "bt/status",
-        "metrics/kpam/cost",
-    ]
-    missing = [entity for entity in expected if entity not in entities]
+    missing = [entity for entity in RECORDED if entity not in entities]
     assert not missing, f"missing {missing}; has {sorted(entities)}"
     assert any(entity.startswith("world/plan/") and "LineStrips3D" in " ".join(entities[entity]) for entity in entities)
     assert not list(tmp_path.glob(".*partial"))
+    return perception, entities
+
+
+@pytest.mark.slow
+def test_run_json_and_the_recording_of_a_successful_oracle_trial(tmp_path, capsys):
+    perception, entities = run_json_and_recording("oracle", tmp_path, capsys)
+    # The oracle reads the true keypoints (no noise configured): scored at the capture they came from, the first
+    # detection and the in-hand fit are exact; a wrong capture time would show the object's motion (centimetres).
+    for moment in ("first", "reperceived"):
+        errors = perception[moment]["keypoint_error_mm"]
+        assert all(mm is not None and mm < 1.0 for mm in errors.values()), (moment, errors)
+    assert not [entity for entity in NETWORK_VIEW if entity in entities]
+
+
+@pytest.mark.slow
+@requires_models
+def test_run_json_and_the_recording_of_a_successful_learned_trial(tmp_path, capsys):
+    perception, entities = run_json_and_recording("learned", tmp_path, capsys)
+    errors = perception["first"]["keypoint_error_mm"]
+    assert all(mm is not None and mm < 30.0 for mm in errors.values()), errors
+    assert all(0.0 <= c <= 1.0 for c in perception["first"]["confidence"].values())
+    missing = [entity for entity in NETWORK_VIEW if entity not in entities]
+    assert not missing, f"missing {missing}; has {sorted(e for e in entities if e.startswith('perception'))}"
+    assert "perception/wrist_view/heatmaps/handle_center" in entities
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [4, 5])
 def test_the_mug_on_shelf_tree_succeeds(seed):
-    result = run_trial("mug_on_shelf", seed)
+    result = run_trial("mug_on_shelf", seed, perception="oracle")
     assert result.success, (result.failure_reason, result.recoveries)
     assert result.metrics["robot_contact"] == 0.0 and result.metrics["tilt_rad"] < 0.1
 
@@ -76,7 +110,7 @@ def test_the_mug_on_shelf_tree_succeeds(seed):
 def test_a_hidden_handle_triggers_the_viewpoint_recovery_and_the_trial_still_succeeds():
     # Seen from home, mug 0's handle is behind its body (confidence 0.2); the shelf task needs it
     # too, for the grasp planner to keep the fingers off the handle.
-    result = run_trial("mug_on_shelf", 0)
+    result = run_trial("mug_on_shelf", 0, perception="oracle")
     fired = [(record["name"], record["code"]) for record in result.recoveries]
     assert fired and fired[0] == ("next viewpoint", "LOW_CONFIDENCE")
     assert "handle_center" in result.recoveries[0]["message"]
@@ -86,7 +120,7 @@ def test_a_hidden_handle_triggers_the_viewpoint_recovery_and_the_trial_still_suc
 @pytest.mark.slow
 def test_the_mug_on_rack_tree_hangs_a_mug_after_looking_again():
     # Mug 1's handle is hidden from home (confidence 0.35); a second view finds it, and the mug is hung on the peg.
-    result = run_trial("mug_on_rack", 1)
+    result = run_trial("mug_on_rack", 1, perception="oracle")
     assert [record["name"] for record in result.recoveries][:1] == ["next viewpoint"]
     assert result.success, (result.failure_reason, result.recoveries)
     assert result.metrics["handle_to_peg_axis_m"] < 0.04
@@ -96,7 +130,7 @@ def test_the_mug_on_rack_tree_hangs_a_mug_after_looking_again():
 @pytest.mark.parametrize("seed", [0, 3])
 def test_the_shoe_on_rack_tree_puts_a_shoe_on_the_rack(seed):
     # From home the wrist camera sees heel_top on the heel counter's edge (confidence about 0.9): no recovery needed.
-    result = run_trial("shoe_on_rack", seed)
+    result = run_trial("shoe_on_rack", seed, perception="oracle")
     assert result.success, (result.failure_reason, result.recoveries)
     assert result.recoveries == []
     assert result.metrics["touches_shoe_rack"] == 1.0 and result.metrics["robot_contact"] == 0.0
@@ -106,7 +140,30 @@ def test_the_shoe_on_rack_tree_puts_a_shoe_on_the_rack(seed):
 def test_a_shoe_whose_heel_is_out_of_view_from_home_is_looked_at_again_and_placed():
     # From home, boot 2's heel_top projects outside the wrist image (confidence 0): the viewpoint
     # recovery finds it, and the recoveries that follow (regrasps) still end on the rack.
-    result = run_trial("shoe_on_rack", 2)
+    result = run_trial("shoe_on_rack", 2, perception="oracle")
     fired = [(record["name"], record["code"]) for record in result.recoveries]
     assert fired[0] == ("next viewpoint", "LOW_CONFIDENCE") and "heel_top 0.00" in result.recoveries[0]["message"]
+    assert result.success, (result.failure_reason, result.recoveries)
+
+
+@pytest.mark.slow
+@requires_models
+@pytest.mark.parametrize(("task", "seed"), [("mug_on_shelf", 4), ("mug_on_rack", 2), ("shoe_on_rack", 0)])
+def test_each_task_succeeds_on_the_learned_stage(task, seed):
+    result = run_trial(task, seed)  # the default stage
+    assert result.perception["stage"] == "learned"
+    assert result.success, (result.failure_reason, result.recoveries)
+    errors = result.perception["first"]["keypoint_error_mm"]
+    assert all(mm is not None for mm in errors.values()), errors
+
+
+@pytest.mark.slow
+@requires_models
+def test_the_network_is_unsure_of_a_hidden_handle_and_the_viewpoint_recovery_fires():
+    # Seen from home, mug 0's handle is behind its body: the network's own calibrated confidence in it is low, so
+    # CheckKeypointConfidence fails LOW_CONFIDENCE and the wrist camera moves to another viewpoint.
+    result = run_trial("mug_on_shelf", 0, perception="learned")
+    fired = [(record["name"], record["code"]) for record in result.recoveries]
+    assert fired and fired[0] == ("next viewpoint", "LOW_CONFIDENCE")
+    assert "handle_center" in result.recoveries[0]["message"]
     assert result.success, (result.failure_reason, result.recoveries)

@@ -1,12 +1,15 @@
-"""A campaign: many judged trials of one task, per tree, in worker processes, summarised.
+"""A campaign: many judged trials of one task, per tree and perception stage, in worker processes, summarised.
 
-    summary = run_campaign("mug_on_rack", trials=20, trees=["mug_on_rack", "mug_on_rack_pose"], workers=2)
+    summary = run_campaign("mug_on_rack", trials=20, trees=["mug_on_rack", "mug_on_rack_pose"],
+                           perception=["learned", "oracle"], workers=2)
 
 Trial i of a campaign uses seed i and object i: the category's test-split instance i (generated
-once into ``<out>/objects``), or the i-th asset directory of ``objects_dir`` (cycled). Every tree
-sees the same objects and seeds, so trees are compared side by side. Each trial's run JSON is
-appended to ``<out>/<tree>/trials.jsonl`` as it ends; ``<out>/summary.json`` is written atomically
-at the end. Workers are separate processes (py_trees' blackboard is global to a process).
+once into ``<out>/objects``), or the i-th asset directory of ``objects_dir`` (cycled). Every
+(tree, stage) sees the same objects and seeds, so they are compared side by side. Each trial's
+run JSON is appended to ``<out>/<stage>/<tree>/trials.jsonl`` as it ends (those files are opened,
+and truncated, only once every input is validated and the stage's networks load);
+``<out>/summary.json`` is written atomically at the end. Workers are separate processes (py_trees'
+blackboard is global to a process).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from kpam_bt.world.objects.asset import ObjectAsset, load_asset
 class TrialSpec:
     task: str
     tree: str
+    perception: str
     seed: int
     object_dir: str
 
@@ -64,7 +68,7 @@ def _generated(category: Any, index: int, out_dir: Path) -> Path:
 def _run(spec: TrialSpec) -> dict[str, Any]:
     from kpam_bt.eval.trial import run_trial
 
-    return run_trial(spec.task, spec.seed, tree=spec.tree, object_dir=spec.object_dir).as_dict()
+    return run_trial(spec.task, spec.seed, tree=spec.tree, object_dir=spec.object_dir, perception=spec.perception).as_dict()
 
 
 def _results(specs: Sequence[TrialSpec], workers: int) -> Iterator[tuple[TrialSpec, dict[str, Any]]]:
@@ -77,8 +81,29 @@ def _results(specs: Sequence[TrialSpec], workers: int) -> Iterator[tuple[TrialSp
         yield from zip(specs, pool.map(_run, specs))
 
 
+def median_keypoint_errors(results: Sequence[dict[str, Any]]) -> dict[str, dict[str, float] | None]:
+    """Per moment (``first``, ``reperceived``): the median keypoint error [mm] over every keypoint of every trial
+    (``all``) and per keypoint; None when no trial got there. A keypoint without a position is left out."""
+    medians: dict[str, dict[str, float] | None] = {}
+    for moment in ("first", "reperceived"):
+        by_keypoint: dict[str, list[float]] = {}
+        for result in results:
+            detection = result["perception"][moment]
+            for name, mm in (detection or {}).get("keypoint_error_mm", {}).items():
+                if mm is not None:
+                    by_keypoint.setdefault(name, []).append(mm)
+        pooled = [mm for errors in by_keypoint.values() for mm in errors]
+        medians[moment] = (
+            {"all": statistics.median(pooled), **{k: statistics.median(v) for k, v in sorted(by_keypoint.items())}}
+            if pooled
+            else None
+        )
+    return medians
+
+
 def summarise(results: Sequence[dict[str, Any]], tags: dict[str, tuple[str, ...]]) -> dict[str, Any]:
-    """Success counts (overall and per object tag), failure codes, recoveries fired and median trial time."""
+    """Success counts (overall and per object tag), failure codes, recoveries fired, median keypoint errors at
+    perception time (`median_keypoint_errors`) and median trial time."""
     by_tag: dict[str, list[bool]] = {}
     for result in results:
         for tag in tags.get(result["object"], ()):
@@ -92,6 +117,7 @@ def summarise(results: Sequence[dict[str, Any]], tags: dict[str, tuple[str, ...]
         "failures": dict(Counter(r["failure_reason"]["code"] for r in results if r["failure_reason"])),
         "recoveries": dict(Counter(record["name"] for r in results for record in r["recoveries"])),
         "trials_with_recovery": sum(bool(r["recoveries"]) for r in results),
+        "median_keypoint_error_mm": median_keypoint_errors(results),
         "median_trial_s": statistics.median(r["timings"]["total_s"] for r in results) if results else None,
         "median_sim_time_s": statistics.median(r["timings"]["sim_time_s"] for r in results) if results else None,
     }
@@ -102,41 +128,61 @@ def run_campaign(
     *,
     trials: int,
     trees: Sequence[str] | None = None,
+    perception: Sequence[str] | None = None,
     workers: int = 1,
     objects_dir: str | Path | None = None,
     out_dir: str | Path = "runs/eval",
     on_result=None,
 ) -> dict[str, Any]:
-    """Run `trials` trials per tree; returns ``{"task", "trials", "trees": {tree: summary}}`` (also written to summary.json)."""
+    """Run `trials` trials per (tree, perception stage; default ``learned``); returns ``{"task", "trials",
+    "perception": {stage: {"reads_ground_truth", "trees": {tree: summary}}}}`` (also written to summary.json)."""
+    from kpam_bt.skills.perception_stage import DEFAULT_STAGE, load_networks, perception_stage
+
     if trials < 1:
         raise UserInputError(f"--trials {trials}: must be at least 1")
     if workers < 1:
         raise UserInputError(f"--workers {workers}: must be at least 1")
     task = load_task(task_name)
-    trees = list(trees or [task.tree])
+    trees = list(dict.fromkeys(trees or [task.tree]))
+    stages = [perception_stage(name) for name in dict.fromkeys(perception or [DEFAULT_STAGE])]
     for tree in trees:
         registry.load("tree", tree)  # an unknown tree is a user error before anything runs
+    if any(stage.uses_networks for stage in stages):
+        load_networks(task.category)  # a missing or corrupt checkpoint too (ModelError)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     assets = campaign_objects(task_name, trials, out, objects_dir)
-    specs = [TrialSpec(task_name, tree, seed, str(assets[seed].directory)) for tree in trees for seed in range(trials)]
+    runs = [(stage.name, tree) for stage in stages for tree in trees]
+    specs = [
+        TrialSpec(task_name, tree, stage, seed, str(assets[seed].directory)) for stage, tree in runs for seed in range(trials)
+    ]
     logs = {}
-    for tree in trees:
-        (out / tree).mkdir(exist_ok=True)
-        logs[tree] = (out / tree / "trials.jsonl").open("w")
-    results: dict[str, list[dict[str, Any]]] = {tree: [] for tree in trees}
+    for stage, tree in runs:
+        (out / stage / tree).mkdir(parents=True, exist_ok=True)
+        logs[stage, tree] = (out / stage / tree / "trials.jsonl").open("w")
+    results: dict[tuple[str, str], list[dict[str, Any]]] = {run: [] for run in runs}
     try:
         for spec, result in _results(specs, workers):
-            results[spec.tree].append(result)
-            logs[spec.tree].write(json.dumps(result) + "\n")
-            logs[spec.tree].flush()
+            results[spec.perception, spec.tree].append(result)
+            logs[spec.perception, spec.tree].write(json.dumps(result) + "\n")
+            logs[spec.perception, spec.tree].flush()
             if on_result is not None:
                 on_result(result)
     finally:
         for log in logs.values():
             log.close()
     tags = {asset.name: tuple(asset.tags) for asset in assets}
-    summary = {"task": task.name, "trials": trials, "trees": {tree: summarise(results[tree], tags) for tree in trees}}
+    summary = {
+        "task": task.name,
+        "trials": trials,
+        "perception": {
+            stage.name: {
+                "reads_ground_truth": stage.reads_ground_truth,
+                "trees": {tree: summarise(results[stage.name, tree], tags) for tree in trees},
+            }
+            for stage in stages
+        },
+    }
     staging = out / ".summary.json.tmp"
     staging.write_text(json.dumps(summary, indent=2))
     staging.replace(out / "summary.json")

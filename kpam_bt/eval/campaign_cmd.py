@@ -1,4 +1,7 @@
-"""`kpam-bt eval TASK [--trials N] [--workers K] [--tree NAME ...] [--objects DIR] [--out DIR] [--json]`."""
+"""`kpam-bt eval TASK [--trials N] [--workers K] [--tree NAME ...] [--perception STAGE ...] [--objects DIR] [--out DIR] [--json]`.
+
+Every (tree, perception stage) runs on the same seeds and objects; the table has one row for each.
+"""
 
 from __future__ import annotations
 
@@ -11,20 +14,37 @@ from kpam_bt.eval.campaign import run_campaign
 def _progress(result: dict) -> None:
     outcome = "ok" if result["success"] else f"FAILED {result['failure_reason']['code']}: {result['failure_reason']['message'][:100]}"
     recoveries = f" (recoveries: {', '.join(r['name'] for r in result['recoveries'])})" if result["recoveries"] else ""
-    print(f"  {result['tree']} seed {result['seed']} {result['object']}: {outcome}{recoveries}", flush=True)
+    where = f"{result['tree']} ({result['perception']['stage']})"
+    print(f"  {where} seed {result['seed']} {result['object']}: {outcome}{recoveries}", flush=True)
+
+
+def _errors(medians: dict) -> str:
+    """``first 4.2 / reperceived 3.1``: the pooled median keypoint errors [mm], '-' where none."""
+    return " / ".join(
+        f"{moment} {'-' if medians[moment] is None else format(medians[moment]['all'], '.1f')}"
+        for moment in ("first", "reperceived")
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     summary = run_campaign(
-        args.task, trials=args.trials, trees=args.trees, workers=args.workers,
+        args.task, trials=args.trials, trees=args.trees, perception=args.perception, workers=args.workers,
         objects_dir=args.objects_dir, out_dir=args.out_dir, on_result=_progress,
     )
-    print(f"\n{summary['task']}: {summary['trials']} trials per tree (results in {args.out_dir})")
-    print(f"| tree | success | by tag | recoveries fired | median trial [s] |\n|---|---|---|---|---|")
-    for tree, s in summary["trees"].items():
-        tags = ", ".join(f"{tag} {v['successes']}/{v['trials']}" for tag, v in s["by_tag"].items()) or "-"
-        recoveries = ", ".join(f"{name} x{count}" for name, count in s["recoveries"].items()) or "none"
-        print(f"| {tree} | {s['successes']}/{s['trials']} | {tags} | {recoveries} | {s['median_trial_s']:.1f} |")
+    print(f"\n{summary['task']}: {summary['trials']} trials per tree and perception stage (results in {args.out_dir})")
+    print(
+        "| tree | perception | success | by tag | recoveries fired (trials with any) "
+        "| median keypoint error at perception [mm] | median trial [s] |\n|---|---|---|---|---|---|---|"
+    )
+    for stage, runs in summary["perception"].items():
+        label = f"{stage} (reads ground truth)" if runs["reads_ground_truth"] else stage
+        for tree, s in runs["trees"].items():
+            tags = ", ".join(f"{tag} {v['successes']}/{v['trials']}" for tag, v in s["by_tag"].items()) or "-"
+            recoveries = ", ".join(f"{name} x{count}" for name, count in s["recoveries"].items()) or "none"
+            print(
+                f"| {tree} | {label} | {s['successes']}/{s['trials']} | {tags} | {recoveries} "
+                f"({s['trials_with_recovery']}) | {_errors(s['median_keypoint_error_mm'])} | {s['median_trial_s']:.1f} |"
+            )
     if args.json:
         print(json.dumps(summary))
     return 0

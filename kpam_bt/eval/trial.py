@@ -1,13 +1,18 @@
 """One trial: task -> cell -> object -> resources -> tree -> executive -> judge -> result.
 
-    result = run_trial("mug_on_rack", seed=3)             # the task's own tree, test instance 3
+    result = run_trial("mug_on_rack", seed=3)             # the task's own tree, test instance 3, learned perception
+    result = run_trial("mug_on_rack", 3, perception="oracle")   # the ablation that reads ground truth
     result.as_dict()                                      # the run JSON of DESIGN.md
 
 The seed fixes everything: the object (the category's test-split instance with index = seed,
 unless an asset directory is given), its start pose on the table, the cameras' depth noise, the
-sampling planner's stream and the detector's noise. The tree never reads ground truth; the trial
-hands ground truth to two parties only: the oracle detector stage (as a callable in
-``Resources.extras``, see kpam_bt/skills/perception_stage.py) and the judge, after the tree ends.
+sampling planner's stream and the oracle detector's noise. The perception stage (``learned`` or
+``oracle``, kpam_bt/skills/perception_stage.py) reaches the skills in ``Resources.extras``, so
+one tree serves every stage. The tree never reads ground truth; the trial hands it to the oracle
+stage only (as a callable in ``Resources.extras``) and uses it itself after the tree ends: the
+judge scores the physics, and the keypoints the skills acted on (their ``perception_log``) are
+compared with the true keypoints at the capture they came from (the runner notes the object's
+true pose at every capture; the object does not move between a perception round and SolveKpam).
 
 A task failure is a result (``success`` false, ``failure_reason`` from the failing skill's error
 report, or from the judge when the tree finished but the physics check fails). Bad input (an
@@ -19,7 +24,7 @@ from __future__ import annotations
 
 import tempfile
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -45,7 +50,11 @@ class TrialResult:
 
     `failure_reason` is None on success, else ``{"code", "message", "skill"}``; `metrics` are the
     judge's (SI units); `timings` are seconds unless a key says ``_ms``; `recoveries` lists every
-    recovery that fired (``{"name", "code", "skill", "message"}``), in order.
+    recovery that fired (``{"name", "code", "skill", "message"}``), in order. `perception` is
+    ``{"stage": NAME, "first": DETECTION, "reperceived": DETECTION}``: the first keypoints SolveKpam
+    acted on and the first RePerceive measured or fitted in the hand, each ``{"skill",
+    "keypoint_error_mm": {keypoint: mm}, "confidence": {keypoint: c}}`` (None when that never
+    happened; an error is None for a keypoint without a position).
     """
 
     task: str
@@ -58,6 +67,7 @@ class TrialResult:
     timings: dict[str, Any]
     recoveries: list[dict[str, str]]
     ticks: int
+    perception: dict[str, Any]
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -144,6 +154,43 @@ def ground_truth_keypoints(cell: Any) -> Callable[[], dict[str, np.ndarray]]:
     return keypoints_W
 
 
+class CaptureLog:
+    """The object's true pose at every capture of a run (``Resources.extras[ON_CAPTURE]``), to score perception."""
+
+    def __init__(self, cell: Any):
+        self.cell = cell
+        self.X_WO_at: list[tuple[float, np.ndarray]] = []  # (sim_time_s, X_WO) per capture, in order
+
+    def __call__(self, observation: Any) -> None:
+        self.X_WO_at.append((float(observation.sim_time_s), self.cell.X_WO()))
+
+    def X_WO_before(self, sim_time_s: float) -> np.ndarray | None:
+        """The object's pose at the latest capture at or before `sim_time_s` (None before any capture)."""
+        earlier = [X_WO for time_s, X_WO in self.X_WO_at if time_s <= sim_time_s]
+        return earlier[-1] if earlier else None
+
+
+def score_perception(stage: str, log: Sequence[Any], captures: CaptureLog, keypoints_O: Mapping[str, np.ndarray]) -> dict:
+    """The run JSON's ``perception``: the first detection and the first re-perception of `log` (PerceivedKeypoints),
+    each scored against the true keypoints at the latest capture before it was acted on."""
+    from kpam_bt.transforms import transform_points
+
+    def scored(record: Any) -> dict[str, Any]:
+        X_WO = captures.X_WO_before(record.sim_time_s)
+        errors: dict[str, float | None] = {}
+        for name, p_W in record.keypoints_W.items():
+            truth_W = None if X_WO is None or name not in keypoints_O else transform_points(X_WO, keypoints_O[name])
+            finite = truth_W is not None and bool(np.all(np.isfinite(p_W)))
+            errors[name] = float(1000.0 * np.linalg.norm(p_W - truth_W)) if finite else None
+        return {"skill": record.skill, "keypoint_error_mm": errors, "confidence": dict(record.confidence)}
+
+    perception: dict[str, Any] = {"stage": stage}
+    for moment in ("first", "reperceived"):
+        record = next((record for record in log if record.moment == moment), None)
+        perception[moment] = None if record is None else scored(record)
+    return perception
+
+
 class _TickRecorder:
     """The executive's per-tick callback when recording: robot and object poses, the tree's status."""
 
@@ -198,18 +245,29 @@ def run_trial(
     tick_budget: int = DEFAULT_TICK_BUDGET,
     timeout_s: float = DEFAULT_TIMEOUT_S,
     tree_options: Mapping[str, Any] | None = None,
+    perception: str = "learned",
 ) -> TrialResult:
     """Run one trial of a task (a shipped name or a task file) with `tree` (default: the task's own).
 
     `tree_options` are passed to the tree builder (TreeOptions fields, e.g. ``max_new_views``).
+    `perception` names the perception stage (kpam_bt.skills.perception_stage.STAGES); with
+    networks, torch runs on one thread (trials run side by side, one per core).
     """
+    from py_trees.blackboard import Blackboard
+
     from kpam_bt.executive import run_tree
     from kpam_bt.manipulation.toolbox import Toolbox, ToolboxConfig
     from kpam_bt.skills.base import Resources
-    from kpam_bt.skills.perception_stage import ORACLE_GROUND_TRUTH
+    from kpam_bt.skills.perception_stage import ON_CAPTURE, ORACLE_GROUND_TRUTH, PERCEPTION_STAGE, perception_stage
+    from kpam_bt.trees import dataflow as keys
     from kpam_bt.world.scene_cmd import category_keypoints
 
     start_s = time.perf_counter()
+    stage = perception_stage(perception)
+    if stage.uses_networks:
+        import torch
+
+        torch.set_num_threads(1)
     task = load_task(task_name_or_path)
     tree_name = tree or task.tree
     root = registry.load("tree", tree_name)(task, **dict(tree_options or {}))
@@ -226,14 +284,20 @@ def run_trial(
             recorder = stack.enter_context(Recorder(rerun_path, category_keypoints()))
             on_tick = _TickRecorder(recorder, cell)
             on_tick.start()
-        resources = Resources(
-            task=task,
-            cell=cell,
-            recorder=recorder,
-            extras={ORACLE_GROUND_TRUTH: ground_truth_keypoints(cell), "toolbox": toolbox, "seed": seed},
-        )
+        captures = CaptureLog(cell)
+        extras = {
+            PERCEPTION_STAGE: stage.name,
+            ORACLE_GROUND_TRUTH: ground_truth_keypoints(cell),
+            ON_CAPTURE: captures,
+            "toolbox": toolbox,
+            "seed": seed,
+        }
+        resources = Resources(task=task, cell=cell, recorder=recorder, extras=extras)
+        log_key = Blackboard.absolute_name("/", keys.PERCEPTION_LOG)
+        Blackboard.unset(log_key)  # a tree without a writer must not see an earlier trial's
         build_s = time.perf_counter() - start_s
         execution = run_tree(root, resources, tick_budget=tick_budget, timeout_s=timeout_s, on_tick=on_tick)
+        scored = score_perception(stage.name, Blackboard.storage.get(log_key, ()), captures, asset.keypoints_O)
         judge_start_s = time.perf_counter()
         metrics: dict[str, float] = {}
         failure = None if execution.failure_reason is None else execution.failure_reason.as_dict()
@@ -266,4 +330,5 @@ def run_trial(
         timings=timings,
         recoveries=run["recoveries"],
         ticks=execution.ticks,
+        perception=scored,
     )

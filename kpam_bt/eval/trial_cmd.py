@@ -1,4 +1,6 @@
-"""`kpam-bt run TASK [--seed N] [--tree NAME] [--object DIR] [--rerun FILE.rrd] [--json]`: one trial end to end.
+"""`kpam-bt run TASK [--seed N] [--tree NAME] [--object DIR] [--perception {learned,oracle}] [--rerun FILE.rrd] [--json]`.
+
+One trial end to end, with the perception stage named (default learned; oracle reads ground truth).
 
 Prints what ran and how it ended; with --json the last line is the run JSON (DESIGN.md). A task
 failure exits 0 (it is a result); bad input exits 2 (kpam_bt.cli turns the UserInputError into
@@ -14,7 +16,10 @@ from kpam_bt.eval.trial import run_trial
 
 
 def main(args: argparse.Namespace) -> int:
-    result = run_trial(args.task, args.seed, tree=args.tree, object_dir=args.object_dir, rerun_path=args.rerun_path)
+    result = run_trial(
+        args.task, args.seed, tree=args.tree, object_dir=args.object_dir, rerun_path=args.rerun_path,
+        perception=args.perception,
+    )
     reason = result.failure_reason
     outcome = "success" if reason is None else f"FAILED: {reason['code']} from {reason['skill']}: {reason['message']}"
     print(f"kpam-bt run: {result.task} seed {result.seed}, tree {result.tree}, object {result.object}: {outcome}")
@@ -24,6 +29,12 @@ def main(args: argparse.Namespace) -> int:
         f"  {result.ticks} ticks, {result.timings['sim_time_s']:.1f} s simulated, {result.timings['total_s']:.1f} s wall"
         + "".join(f"; {name} {value:.4g}" for name, value in result.metrics.items())
     )
+    for moment, detection in result.perception.items():
+        if moment != "stage" and detection is not None:
+            errors = ", ".join(
+                f"{name} {'-' if mm is None else f'{mm:.1f}'}" for name, mm in detection["keypoint_error_mm"].items()
+            )
+            print(f"  {result.perception['stage']} perception, {moment} ({detection['skill']}): error [mm] {errors}")
     if args.rerun_path:
         print(f"  recording: {args.rerun_path}")
     if args.json:

@@ -25,7 +25,9 @@ class CheckKeypointConfidence(Skill):
     """Condition: every needed keypoint has at least the threshold confidence, else LOW_CONFIDENCE.
 
     Needed are the configured keypoints, or by default those of the task's kPAM spec and those
-    the grasp planner of its category reads (a mug's handle, to grasp away from it).
+    the grasp planner of its category reads (a mug's handle, to grasp away from it). On the
+    learned stage the confidence is the network's calibrated P(error <= 2 cm), so the viewpoint
+    recovery fires on what the network itself is unsure of; on the oracle stage it is visibility.
     """
 
     @dataclass(frozen=True)

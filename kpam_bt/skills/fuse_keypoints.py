@@ -1,21 +1,32 @@
-"""FuseKeypoints: confidence-weighted fusion of the keypoints of every view of this perception round."""
+"""FuseKeypoints: fusion of the keypoints of every view of this perception round (kpam_bt.perception.fusion)."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 from py_trees.common import Status
 from py_trees.ports import NoDataAvailable, PortInformation
 
+from kpam_bt.perception.fusion import CONFIDENCE_FLOOR, COVARIANCE_FLOOR_M
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.trees import dataflow as keys
 
 
 class FuseKeypoints(Skill):
-    """Fuse this round's views: confidence-weighted positions, noisy-OR confidences (kpam_bt.perception.fusion).
+    """Fuse this round's views: by predicted covariance and confidence, or by confidence alone (the oracle).
 
-    The object has not moved between the views of a round (the tree forgets the views when a
-    pick attempt starts), so every view is fused at once, each with its raw confidences.
+    Views with a predicted covariance (the network) are fused in information form, weighted by
+    confidence times inverse covariance, with the best view's confidence; views without one (the
+    oracle) by their confidences with noisy-OR confidences (kpam_bt.perception.fusion). The
+    object has not moved between the views of a round (the tree forgets the views when a pick
+    attempt starts), so every view is fused at once, each with its raw confidences.
     """
+
+    @dataclass(frozen=True)
+    class Config:
+        confidence_floor: float = CONFIDENCE_FLOOR  # [1] views below this in a keypoint do not move it (covariance fusion)
+        covariance_floor_m: float = COVARIANCE_FLOOR_M  # [m] isotropic sigma added to each predicted covariance
 
     INPUT_PORTS = {keys.KEYPOINTS_VIEW: PortInformation(KeypointEstimate, description="the latest view's keypoints")}
     OUTPUT_PORTS = {
@@ -32,7 +43,9 @@ class FuseKeypoints(Skill):
         except NoDataAvailable:
             views = ()
         views = (*views, self.get_input(keys.KEYPOINTS_VIEW))
-        fused = fuse(views)
+        fused = fuse(
+            views, confidence_floor=self.config.confidence_floor, covariance_floor_m=self.config.covariance_floor_m
+        )
         self._set_output(keys.KEYPOINT_VIEWS, views)
         self._set_output(keys.KEYPOINTS, fused)
         task = self.resources.task

@@ -22,13 +22,15 @@ class Perceive(Skill):
     when a pick attempt starts) writes its segmented points to ``object_points``, the cloud the
     grasp planner works on; later views add keypoint evidence only. (Merging the clouds of the
     oblique recovery views misled the grasp planner: on mug_on_shelf seeds 0 and 3 the fingers
-    wedged on the wall and would not let go.)
+    wedged on the wall and would not let go.) Segmenter and detector are the run's perception stage's
+    (kpam_bt.skills.perception_stage: ``learned`` by default; ``oracle`` reads ground truth) unless named.
     """
 
     @dataclass(frozen=True)
     class Config:
         camera: str = "wrist"  # the cell camera to capture
-        detector: str = "oracle"  # the keypoint detector stage (kpam_bt.skills.perception_stage.DETECTORS)
+        segmenter: str = "stage"  # 'stage' (the run's perception stage's), or learned | geometric (the fallback)
+        detector: str = "stage"  # 'stage' (the run's perception stage's), or network | oracle (reads ground truth)
         expected_height_m: float = 0.05  # the object's expected centroid height above the start area
 
     OUTPUT_PORTS = {
@@ -42,22 +44,22 @@ class Perceive(Skill):
     errors = frozenset({ErrorCode.NO_OBJECT})
 
     def setup(self, **kwargs) -> None:
-        from kpam_bt.skills.perception_stage import make_detector
+        from kpam_bt.skills.perception_stage import Perception
 
         super().setup(**kwargs)
         self.cell = self.resources.require("cell", self.name)
         self.task = self.resources.require("task", self.name)
-        self.detector = make_detector(self.config.detector, self.resources, self.name, self.resources.extras.get("seed", 0))
+        self.perception = Perception.for_skill(self.config.segmenter, self.config.detector, self.resources, self.name)
         start = self.cell.layout.object_start
         self.expected_W = np.array([*start.center_xy, self.config.expected_height_m])
         self.views = 0
 
     def update(self) -> Status:
         from kpam_bt.perception.segmentation import ObjectNotFoundError
-        from kpam_bt.skills.perception_stage import look, record_look
+        from kpam_bt.skills.perception_stage import record_look
 
         try:
-            view = look(self.cell, self.config.camera, self.detector, self.expected_W, self.task.scene.fixtures)
+            view = self.perception.look(self.cell, self.config.camera, self.expected_W, self.task.scene.fixtures)
         except ObjectNotFoundError as error:
             return self.fail(ErrorCode.NO_OBJECT, str(error))
         self.views += 1

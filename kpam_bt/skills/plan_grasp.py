@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from py_trees.common import Status
 from py_trees.ports import PortInformation
@@ -20,8 +22,14 @@ class PlanGrasp(Skill):
     A candidate is kept when IK reaches its grasp and pregrasp poses and, applying the action,
     its place, pre-place and retreat poses (kpam_bt.manipulation.carry.placeable). When no
     candidate can be placed, those the arm can merely reach are handed on: re-perception may
-    correct the action, and the carry's recovery tries other kPAM solutions.
+    correct the action, and the carry's recovery tries other kPAM solutions. It refuses
+    (LOW_CONFIDENCE) to plan from a keypoint the category's planner reads (a mug's handle) below
+    ``min_confidence``.
     """
+
+    @dataclass(frozen=True)
+    class Config:
+        min_confidence: float = 0.25  # [1] a keypoint the grasp planner reads below this is not acted on
 
     INPUT_PORTS = {
         keys.KEYPOINTS: PortInformation(KeypointEstimate, description="the fused keypoints (which part to grasp)"),
@@ -53,9 +61,10 @@ class PlanGrasp(Skill):
 
         estimate = self.get_input(keys.KEYPOINTS)
         needed = MUG_KEYPOINTS if self.task.category == "mug" else SHOE_KEYPOINTS
-        unseen = [name for name in needed if name in estimate.names and estimate.confidence_of([name])[name] == 0.0]
-        if unseen:
-            return self.fail(ErrorCode.LOW_CONFIDENCE, f"the grasp planner needs {', '.join(unseen)}, which were not seen")
+        low = estimate.low_confidence(self.config.min_confidence, [name for name in needed if name in estimate.names])
+        if low:
+            seen = ", ".join(f"{name} {c:.2f}" for name, c in estimate.confidence_of(low).items())
+            return self.fail(ErrorCode.LOW_CONFIDENCE, f"the grasp planner needs keypoints below {self.config.min_confidence:g}: {seen}")
         T_action = self.get_input(keys.KPAM_SOLUTION).T_action
         T_approach = T_action if self.problem.approach_offset_W is None else approach_transform(self.problem, T_action)
         points_W = self.get_input(keys.OBJECT_POINTS)

@@ -14,6 +14,7 @@ from kpam_bt.kpam.solution import KpamSolution
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.grasp import ExecutedGrasp
 from kpam_bt.skills.motion_skill import MotionSkill
+from kpam_bt.skills.perception_stage import PERCEPTION_LOG_DOC
 from kpam_bt.skills.solve_kpam import KPAM_SOLUTION_DOC
 from kpam_bt.trees import dataflow as keys
 
@@ -34,7 +35,8 @@ class RePerceive(MotionSkill):
     @dataclass(frozen=True)
     class Config(MotionSkill.Config):
         camera: str = "fixed"  # the camera that sees the holding point
-        detector: str = "oracle"  # the same detector stage as Perceive's
+        segmenter: str = "stage"  # 'stage' (the run's perception stage's), or learned | geometric (the fallback)
+        detector: str = "stage"  # 'stage' (the run's perception stage's), or network | oracle (reads ground truth)
         threshold: float = 0.5  # [1] keypoints seen at least this confidently are measured
         yaw_offsets_deg: tuple[float, ...] = (0.0, 45.0, -45.0, 90.0, -90.0, 180.0)  # turns tried, from the facing one
 
@@ -42,7 +44,10 @@ class RePerceive(MotionSkill):
         keys.KPAM_SOLUTION: PortInformation(KpamSolution, description="the action solved before the grasp: " + KPAM_SOLUTION_DOC),
         keys.GRASP: PortInformation(ExecutedGrasp, description="the executed grasp and the held object"),
     }
-    OUTPUT_PORTS = {keys.ACTION: PortInformation(KpamSolution, description="the corrected action: " + KPAM_SOLUTION_DOC)}
+    OUTPUT_PORTS = {
+        keys.ACTION: PortInformation(KpamSolution, description="the corrected action: " + KPAM_SOLUTION_DOC),
+        keys.PERCEPTION_LOG: PortInformation(tuple, description=PERCEPTION_LOG_DOC),
+    }
     errors = frozenset(
         {
             ErrorCode.GRASP_LOST,
@@ -56,13 +61,13 @@ class RePerceive(MotionSkill):
 
     def setup(self, **kwargs: Any) -> None:
         from kpam_bt.kpam.problem import build_problem
-        from kpam_bt.skills.perception_stage import make_detector
+        from kpam_bt.skills.perception_stage import Perception
         from kpam_bt.world.layout import fixture_frames
 
         super().setup(**kwargs)
         self.task = self.resources.require("task", self.name)
         self.problem = build_problem(self.task.kpam, fixture_frames(self.cell.layout))
-        self.detector = make_detector(self.config.detector, self.resources, self.name, self.resources.extras.get("seed", 0))
+        self.perception = Perception.for_skill(self.config.segmenter, self.config.detector, self.resources, self.name)
         self.holding_W = np.array(self.cell.layout.holding_point_W)
 
     def start(self) -> Any:
@@ -107,12 +112,12 @@ class RePerceive(MotionSkill):
         from kpam_bt.manipulation.held import HeldObjectError
         from kpam_bt.manipulation.stages import tool_pose_now
         from kpam_bt.perception.segmentation import ObjectNotFoundError
-        from kpam_bt.skills.perception_stage import look, record_look
+        from kpam_bt.skills.perception_stage import perception_log_with, record_look
         from kpam_bt.skills.solve_kpam import solve_near
         from kpam_bt.transforms import inv
 
         try:
-            view = look(self.cell, self.config.camera, self.detector, self.holding_W, self.task.scene.fixtures)
+            view = self.perception.look(self.cell, self.config.camera, self.holding_W, self.task.scene.fixtures)
         except ObjectNotFoundError as error:
             return self.fail(ErrorCode.NO_OBJECT, f"the object in the hand: {error}")
         record_look(self.resources.recorder, f"{self.config.camera}_in_hand", self.task.category, view)
@@ -129,6 +134,8 @@ class RePerceive(MotionSkill):
         except HeldObjectError:
             keypoints_W = {**held.keypoints_W(X_WT1), **measured}
             how = f"{len(measured)} keypoints measured, the rest predicted from the grasp"
+        confidence = {name: c for name, c in view.keypoints.confidence_of().items() if name in measured}
+        self._set_output(keys.PERCEPTION_LOG, perception_log_with(self, "reperceived", keypoints_W, confidence))
         planned = self.get_input(keys.KPAM_SOLUTION)
         T_reference = planned.T_action @ X_WT0 @ inv(X_WT1)
         solution = solve_near(self.problem, keypoints_W, T_reference[:3, :3])

@@ -12,6 +12,7 @@ from kpam_bt.kpam.solution import KpamSolution
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
+from kpam_bt.skills.perception_stage import PERCEPTION_LOG_DOC, perception_log_with
 from kpam_bt.trees import dataflow as keys
 
 
@@ -39,13 +40,17 @@ class SolveKpam(Skill):
     of ``yaw_alternatives_deg[k]`` about the world's vertical (a secondary preference: the
     spec's costs and constraints are untouched). Solution 0 rotates the object least. When the
     spec fixes the yaw (no free degree of freedom), an alternative equals solution 0 and the
-    skill fails EXHAUSTED rather than hand back the same action.
+    skill fails EXHAUSTED rather than hand back the same action. It refuses (LOW_CONFIDENCE) to act
+    on a spec keypoint below ``min_confidence``; trees without CheckKeypointConfidence (the single
+    view variant) rely on it. The optimum (index 0: straight after a perception round) is noted
+    in ``perception_log`` as the first detection, for the runner to score.
     """
 
     @dataclass(frozen=True)
     class Config:
         yaw_alternatives_deg: tuple[float, ...] = (0.0, 90.0, -90.0, 180.0)  # preferred turn about world z per index
         same_action_deg: float = 5.0  # an alternative rotating less than this away from solution 0 is the same
+        min_confidence: float = 0.25  # [1] a spec keypoint below this confidence is not acted on (LOW_CONFIDENCE)
 
     INPUT_PORTS = {
         keys.KEYPOINTS: PortInformation(KeypointEstimate, description="the fused keypoints (world frame)"),
@@ -53,7 +58,10 @@ class SolveKpam(Skill):
             int, description="which solution along the free degree of freedom (0 = the optimum)", default_value=0
         ),
     }
-    OUTPUT_PORTS = {keys.KPAM_SOLUTION: PortInformation(KpamSolution, description=KPAM_SOLUTION_DOC)}
+    OUTPUT_PORTS = {
+        keys.KPAM_SOLUTION: PortInformation(KpamSolution, description=KPAM_SOLUTION_DOC),
+        keys.PERCEPTION_LOG: PortInformation(tuple, description=PERCEPTION_LOG_DOC),
+    }
     errors = frozenset({ErrorCode.INFEASIBLE, ErrorCode.EXHAUSTED, ErrorCode.LOW_CONFIDENCE})
 
     def setup(self, **kwargs) -> None:
@@ -73,9 +81,10 @@ class SolveKpam(Skill):
     def update(self) -> Status:
         estimate = self.get_input(keys.KEYPOINTS)
         index = self.get_input(keys.KPAM_SOLUTION_INDEX)
-        unseen = [name for name in self.problem.keypoints if estimate.confidence_of([name])[name] == 0.0]
-        if unseen:
-            return self.fail(ErrorCode.LOW_CONFIDENCE, f"the spec's keypoints {', '.join(unseen)} were not seen")
+        low = estimate.low_confidence(self.config.min_confidence, self.problem.keypoints)
+        if low:
+            seen = ", ".join(f"{name} {c:.2f}" for name, c in estimate.confidence_of(low).items())
+            return self.fail(ErrorCode.LOW_CONFIDENCE, f"the spec's keypoints are below {self.config.min_confidence:g}: {seen}")
         if index >= len(self.config.yaw_alternatives_deg):
             return self.fail(
                 ErrorCode.EXHAUSTED, f"all {len(self.config.yaw_alternatives_deg)} solutions along the free DoF were tried"
@@ -90,6 +99,9 @@ class SolveKpam(Skill):
                 message = f"the spec leaves no free degree of freedom: solution {index} is the optimum"
                 return self.fail(ErrorCode.EXHAUSTED, message)
         self._set_output(keys.KPAM_SOLUTION, solution)
+        if index == 0:
+            log = perception_log_with(self, "first", keypoints_W, estimate.confidence_of())
+            self._set_output(keys.PERCEPTION_LOG, log)
         self._record(solution, keypoints_W)
         self.feedback_message = f"solution {index}: {solution.status}, cost {solution.cost:.3g}"
         return Status.SUCCESS

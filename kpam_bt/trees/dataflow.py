@@ -48,3 +48,8 @@ ACTION = "action"
 
 PLACE_POSE = "place_pose"
 """4x4 X_WG of the gripper at the place goal (X_WG_goal = T_action X_WG). Approach -> Place."""
+
+PERCEPTION_LOG = "perception_log"
+"""tuple of PerceivedKeypoints (kpam_bt.skills.perception_stage): what the skills acted on, for the runner to score
+against ground truth after the run. SolveKpam (the first detection), RePerceive (in the hand), appended; never read
+by the tree."""

@@ -7,11 +7,16 @@ Entity layout (DESIGN.md):
     world/robot/<link>      link pose per step, visual mesh (static)
     world/fixtures/<name>   static mesh
     world/objects/<name>    pose; mesh (static); keypoints (object frame, Points3D with keypoint ids)
-    world/cameras/<cam>     X_WC and Pinhole; <cam>/rgb (Image), <cam>/depth (DepthImage, meter=1)
+    world/cameras/<cam>     X_WC and Pinhole; <cam>/rgb (Image), <cam>/depth (DepthImage, meter=1),
+                            <cam>/mask (SegmentationImage: the segmented object, its category's class id),
+                            <cam>/crop_box (Boxes2D: the network detector's crop)
     world/points/<name>     point clouds (world frame)
     world/perception/<name> estimated keypoints (world frame), radius growing with confidence
     world/kpam/targets      keypoint targets; world/kpam/T_action; world/kpam/moved (keypoints after T_action)
     world/plan/<name>       poses (axes) and trajectories (LineStrips3D)
+    perception/<name>       the network detector's view of a look: crop (Image), crop_mask
+                            (SegmentationImage), heatmaps/<keypoint> (Image, scaled to its peak),
+                            confidence/<keypoint> (Scalars)
     bt/status               TextLog per tick
     metrics/<name>          Scalars
     timelines               tick (sequence) and sim_time (duration, seconds)
@@ -27,6 +32,7 @@ import os
 import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -161,6 +167,31 @@ class Recorder:
         self.stream.log(entity, rr.Pinhole(image_from_camera=observation.K, resolution=[width, height], camera_xyz=rr.ViewCoordinates.RDF))
         self.stream.log(f"{entity}/rgb", rr.Image(observation.rgb))
         self.stream.log(f"{entity}/depth", rr.DepthImage(observation.depth, meter=1.0))
+
+    def log_mask(self, camera: str, category: str, mask: np.ndarray) -> None:
+        """An object mask (HxW bool) over a camera's image at world/cameras/<cam>/mask, as the category's class."""
+        labels = np.asarray(mask, bool).astype(np.uint8) * np.uint8(self.class_ids[category])
+        self.stream.log(f"world/cameras/{camera}/mask", rr.SegmentationImage(labels))
+
+    def log_detection(self, name: str, category: str, camera: str, diagnostics: Any) -> None:
+        """A network detector's view of one look (kpam_bt.perception.learned.detector.DetectionDiagnostics).
+
+        At perception/<name>: the crop it saw (crop_rgb, h x w x 3 uint8), its mask (crop_mask), one
+        heatmap per keypoint (heatmaps, P x h x w, each scaled to its own peak) and each keypoint's
+        confidence; the crop's box (u0, v0, u1, v1) [px] on world/cameras/<camera>.
+        """
+        entity = f"perception/{name}"
+        self.stream.log(f"{entity}/crop", rr.Image(np.asarray(diagnostics.crop_rgb, np.uint8)))
+        crop_mask = np.asarray(diagnostics.crop_mask, bool).astype(np.uint8) * np.uint8(self.class_ids[category])
+        self.stream.log(f"{entity}/crop_mask", rr.SegmentationImage(crop_mask))
+        for keypoint, heatmap, confidence in zip(diagnostics.names, diagnostics.heatmaps, diagnostics.confidence):
+            heatmap = np.nan_to_num(np.asarray(heatmap, float))
+            peak = max(float(heatmap.max()), 1e-12)
+            scaled = (255.0 * np.clip(heatmap / peak, 0.0, 1.0)).astype(np.uint8)
+            self.stream.log(f"{entity}/heatmaps/{keypoint}", rr.Image(scaled, color_model="L"))
+            self.stream.log(f"{entity}/confidence/{keypoint}", rr.Scalars(float(confidence)))
+        box = rr.Boxes2D(array=np.asarray(diagnostics.box, float), array_format=rr.Box2DFormat.XYXY, labels=[name])
+        self.stream.log(f"world/cameras/{camera}/crop_box", box)
 
     def log_points(self, name: str, points_W: np.ndarray, colors: np.ndarray | None = None, radius_m: float = 0.0015) -> None:
         """A point cloud (N, 3) in the world frame at world/points/<name>, optional uint8 colours (N, 3)."""

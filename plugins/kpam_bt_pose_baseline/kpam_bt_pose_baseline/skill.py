@@ -13,7 +13,8 @@ No kPAM program is solved for the object at hand: X_WO_goal was made once, for t
 reference's pose, which a pose cannot adapt to size: the object's keypoints land at
 X_WO_goal (s p_O), not where the task wants them (the paper's small mug whose handle misses the
 peg). The skill has SolveKpam's ports and writes a `KpamSolution` (a `PoseBaselineSolution`), so
-the rest of a tree runs unchanged.
+the rest of a tree runs unchanged; like SolveKpam it notes the keypoints it acted on in
+``perception_log``, so a trial scores the perception of pose trees too.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from kpam_bt.kpam.solution import KpamSolution
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
+from kpam_bt.skills.perception_stage import PERCEPTION_LOG_DOC, perception_log_with
 from kpam_bt.trees import dataflow as keys
 
 
@@ -68,7 +70,8 @@ class PoseBaselineAction(Skill):
     OUTPUT_PORTS = {
         keys.KPAM_SOLUTION: PortInformation(
             KpamSolution, description="the action: a PoseBaselineSolution, a KpamSolution with the pose fit behind it"
-        )
+        ),
+        keys.PERCEPTION_LOG: PortInformation(tuple, description=PERCEPTION_LOG_DOC),
     }
     errors = frozenset({ErrorCode.LOW_CONFIDENCE, ErrorCode.EXHAUSTED})
 
@@ -108,6 +111,7 @@ class PoseBaselineAction(Skill):
                 ErrorCode.LOW_CONFIDENCE, f"{error} (keypoints >= {self.config.min_confidence:g}: {', '.join(weights) or 'none'})"
             )
         self._set_output(keys.KPAM_SOLUTION, solution)
+        self._set_output(keys.PERCEPTION_LOG, perception_log_with(self, "first", estimate.as_dict(), confidence))
         self._record(solution, estimate)
         self.feedback_message = (
             f"fit to {self.reference.name}: rms {1000 * solution.fit_rms_m:.1f} mm, scale {solution.scale:.3f}; "

@@ -1,0 +1,131 @@
+"""Perception stages: which segmenter and detector a skill gets, bad names, the perception log and its scoring.
+
+The learned stage's tests need the shipped networks (kpam_bt/models/*.pt) and skip, naming the
+file, until they exist (`requires_models`, also used by test_trial.py).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from test_trees_mocks import clean_blackboard  # noqa: F401 - autouse
+
+import kpam_bt
+from kpam_bt.cli import main
+from kpam_bt.errors import UserInputError
+from kpam_bt.eval.trial import CaptureLog, run_trial, score_perception
+from kpam_bt.skills.base import Resources
+from kpam_bt.skills.perception_stage import (
+    ORACLE_GROUND_TRUTH,
+    PERCEPTION_STAGE,
+    GeometricSegmenter,
+    PerceivedKeypoints,
+    make_detector,
+    make_segmenter,
+    perception_stage,
+)
+from kpam_bt.task import load_task
+from kpam_bt.transforms import make_X
+
+SEGMENTATION_MODEL = Path(kpam_bt.__file__).parent / "models" / "segmentation.pt"
+requires_models = pytest.mark.skipif(
+    not SEGMENTATION_MODEL.is_file(),
+    reason=f"the learned perception stage needs the shipped networks; {SEGMENTATION_MODEL} is not there yet",
+)
+
+
+def resources(stage: str | None, **extras) -> Resources:
+    chosen = {} if stage is None else {PERCEPTION_STAGE: stage}
+    return Resources(task=load_task("mug_on_rack"), extras={**chosen, **extras})
+
+
+def test_the_stages_name_their_parts_and_an_unknown_stage_lists_the_choices():
+    assert (perception_stage("learned").segmenter, perception_stage("learned").detector) == ("learned", "network")
+    oracle = perception_stage("oracle")
+    assert (oracle.segmenter, oracle.detector, oracle.reads_ground_truth) == ("geometric", "oracle", True)
+    assert "READS GROUND TRUTH" in oracle.doc and not perception_stage("learned").reads_ground_truth
+    with pytest.raises(UserInputError, match=r"--perception: 'lerned' is not a perception stage \(learned, oracle\)"):
+        perception_stage("lerned")
+    with pytest.raises(UserInputError, match=r"'lerned' is not a perception stage \(learned, oracle\)"):
+        run_trial("mug_on_rack", 0, perception="lerned")
+
+
+@pytest.mark.parametrize("command", [["run", "mug_on_rack"], ["eval", "mug_on_rack", "--perception", "oracle"]])
+def test_a_bad_stage_on_the_command_line_exits_2_with_one_line_naming_the_choices(command, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command, "--perception", "lerned"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "'lerned'" in err and "learned" in err and "oracle" in err
+
+
+def test_a_bad_stage_in_a_campaign_keeps_the_earlier_results(tmp_path):
+    from kpam_bt.eval.campaign import run_campaign
+
+    earlier = tmp_path / "oracle" / "mug_on_rack" / "trials.jsonl"
+    earlier.parent.mkdir(parents=True)
+    earlier.write_text('{"seed": 0}\n')
+    with pytest.raises(UserInputError, match="not a perception stage"):
+        run_campaign("mug_on_rack", trials=1, perception=["oracle", "lerned"], out_dir=tmp_path)
+    assert earlier.read_text() == '{"seed": 0}\n'
+
+
+def test_the_oracle_stage_gives_the_geometric_segmenter_and_the_oracle_detector():
+    extras = {ORACLE_GROUND_TRUTH: lambda: {"top_center": np.zeros(3)}}
+    assert isinstance(make_segmenter("stage", resources("oracle"), "Perceive"), GeometricSegmenter)
+    detector = make_detector("stage", resources("oracle", **extras), "Perceive")
+    assert detector.source == "oracle"
+
+
+def test_a_skill_may_name_the_fallback_segmenter_and_bad_config_values_list_the_choices():
+    # On the learned stage, 'geometric' needs no network.
+    assert isinstance(make_segmenter("geometric", resources("learned"), "Perceive"), GeometricSegmenter)
+    with pytest.raises(UserInputError, match=r"skill 'Perceive' config segmenter: 'magic' is not one \(geometric, learned, stage\)"):
+        make_segmenter("magic", resources("oracle"), "Perceive")
+    with pytest.raises(UserInputError, match=r"config detector: 'magic' is not one \(network, oracle, stage\)"):
+        make_detector("magic", resources("oracle"), "Perceive")
+
+
+def test_the_skills_show_their_stage_fields():
+    from kpam_bt import registry
+
+    for skill in ("Perceive", "RePerceive"):
+        lines = registry.load("skill", skill).describe().lines()
+        assert "config  segmenter: str = 'stage'" in lines and "config  detector: str = 'stage'" in lines
+    assert any(line.startswith("config  min_confidence: float") for line in registry.load("skill", "SolveKpam").describe().lines())
+    assert any(line.startswith("config  min_confidence: float") for line in registry.load("skill", "PlanGrasp").describe().lines())
+
+
+@requires_models
+def test_the_learned_stage_is_the_default_and_loads_its_networks_once():
+    from kpam_bt.perception.learned.detector import NetworkKeypointDetector
+
+    segmenter = make_segmenter("stage", resources(None), "Perceive")
+    detector = make_detector("stage", resources(None), "Perceive")
+    assert segmenter.source == "learned" and isinstance(detector, NetworkKeypointDetector)
+    assert make_segmenter("stage", resources("learned"), "RePerceive").model is segmenter.model
+    assert make_detector("stage", resources("learned"), "RePerceive") is detector
+
+
+def record(moment: str, keypoints_W: dict, sim_time_s: float) -> PerceivedKeypoints:
+    return PerceivedKeypoints(moment, "skill", keypoints_W, {name: 0.9 for name in keypoints_W}, sim_time_s)
+
+
+def test_perception_is_scored_against_the_truth_at_the_latest_capture_before_it_was_acted_on():
+    keypoints_O = {"top_center": np.array([0.0, 0.0, 0.1]), "handle_center": np.array([0.05, 0.0, 0.05])}
+    poses = iter([make_X(p=[0.5, 0.0, 0.0]), make_X(p=[0.5, 0.0, 0.0]), make_X(p=[0.3, 0.2, 0.4])])
+    captures = CaptureLog(SimpleNamespace(X_WO=lambda: next(poses)))
+    for time_s in (1.0, 2.0, 9.0):  # two wrist views on the table, then the object in the hand
+        captures(SimpleNamespace(sim_time_s=time_s))
+    first = record("first", {"top_center": np.array([0.503, 0.0, 0.1]), "handle_center": np.full(3, np.nan)}, 2.5)
+    in_hand = record("reperceived", {"top_center": np.array([0.3, 0.2, 0.5])}, 9.0)
+    later = record("first", {"top_center": np.zeros(3)}, 20.0)  # a regrasp round: the first one is reported
+    scored = score_perception("learned", [first, in_hand, later], captures, keypoints_O)
+    assert scored["stage"] == "learned"
+    assert scored["first"]["keypoint_error_mm"] == {"top_center": pytest.approx(3.0), "handle_center": None}
+    assert scored["reperceived"]["keypoint_error_mm"] == {"top_center": pytest.approx(0.0)}
+    assert scored["first"]["confidence"] == {"top_center": 0.9, "handle_center": 0.9}
+    assert score_perception("oracle", [], captures, keypoints_O) == {"stage": "oracle", "first": None, "reperceived": None}
