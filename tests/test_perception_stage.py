@@ -11,12 +11,14 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from py_trees.blackboard import Blackboard
 from test_trees_mocks import clean_blackboard  # noqa: F401 - autouse
 
 import kpam_bt
 from kpam_bt.cli import main
 from kpam_bt.errors import UserInputError
 from kpam_bt.eval.trial import CaptureLog, run_trial, score_perception
+from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Resources
 from kpam_bt.skills.perception_stage import (
     ORACLE_GROUND_TRUTH,
@@ -129,3 +131,85 @@ def test_perception_is_scored_against_the_truth_at_the_latest_capture_before_it_
     assert scored["reperceived"]["keypoint_error_mm"] == {"top_center": pytest.approx(0.0)}
     assert scored["first"]["confidence"] == {"top_center": 0.9, "handle_center": 0.9}
     assert score_perception("oracle", [], captures, keypoints_O) == {"stage": "oracle", "first": None, "reperceived": None}
+
+
+def test_campaign_summaries_give_the_median_keypoint_error_at_each_moment():
+    from kpam_bt.eval.campaign import median_keypoint_errors
+
+    def trial(first: dict | None, reperceived: dict | None) -> dict:
+        wrap = lambda errors: None if errors is None else {"keypoint_error_mm": errors}  # noqa: E731
+        return {"perception": {"stage": "learned", "first": wrap(first), "reperceived": wrap(reperceived)}}
+
+    results = [trial({"a": 1.0, "b": 5.0}, None), trial({"a": 3.0, "b": None}, None)]
+    assert median_keypoint_errors(results) == {"first": {"all": 3.0, "a": 2.0, "b": 5.0}, "reperceived": None}
+
+
+class CovarianceOracle:
+    """A stand-in for the keypoint network, built on the oracle: a covariance per keypoint and diagnostics."""
+
+    source = "network"
+
+    def __init__(self, oracle, sigma_m: float):
+        self.oracle, self.sigma_m = oracle, sigma_m
+        self.last_diagnostics = None
+
+    def detect(self, observation, object_mask):
+        estimate = self.oracle.detect(observation, object_mask)
+        count = len(estimate.names)
+        self.last_diagnostics = SimpleNamespace(
+            crop_rgb=observation.rgb[:32, :32], crop_mask=object_mask[:32, :32], heatmaps=np.ones((count, 32, 32)),
+            box=(0.0, 0.0, 32.0, 32.0), names=estimate.names, confidence=estimate.confidence,
+        )
+        covariance_W = np.tile(np.eye(3) * self.sigma_m**2, (count, 1, 1))
+        return KeypointEstimate(estimate.names, estimate.p_W, estimate.confidence, self.source, estimate.camera,
+                                estimate.X_WC, covariance_W)
+
+
+def test_the_learned_stage_wires_its_segmenter_and_detector_into_perceive_fuse_and_the_recording(monkeypatch, tmp_path):
+    """The networks replaced by stand-ins (the geometric segmenter, the oracle with a covariance): Perceive and
+    FuseKeypoints run the learned stage's path end to end, fuse by covariance and record the network's view."""
+    import py_trees
+
+    from kpam_bt import registry
+    from kpam_bt.eval.trial import ground_truth_keypoints, trial_asset, trial_cell
+    from kpam_bt.perception.oracle import OracleDetectorConfig, OracleKeypointDetector
+    from kpam_bt.skills import perception_stage as stage
+    from kpam_bt.trees import dataflow as keys
+    from kpam_bt.viz.recorder import Recorder
+    from kpam_bt.viz.rrd import contents, verify
+    from kpam_bt.world.scene_cmd import category_keypoints
+
+    task = load_task("mug_on_rack")
+    with trial_cell(task, trial_asset(task, 2, None, tmp_path), 2) as cell:
+        oracle = OracleKeypointDetector(ground_truth_keypoints(cell), OracleDetectorConfig.for_category("mug"))
+        monkeypatch.setattr(stage, "_learned_segmenter", lambda: SimpleNamespace(segment=_geometric_segment))
+        monkeypatch.setattr(stage, "_network_detector", lambda category: CovarianceOracle(oracle, 0.01))
+        captured = []
+        path = tmp_path / "look.rrd"
+        with Recorder(path, category_keypoints()) as recorder:
+            resources = Resources(task=task, cell=cell, recorder=recorder, extras={PERCEPTION_STAGE: "learned",
+                                  stage.ON_CAPTURE: captured.append})
+            look = py_trees.composites.Sequence(
+                "look", memory=True, children=[registry.load("skill", name)() for name in ("Perceive", "FuseKeypoints")]
+            )
+            py_trees.trees.setup(look, resources=resources)
+            recorder.set_time(0, 0.0)
+            look.tick_once()
+            assert look.status.name == "SUCCESS"
+        fused = Blackboard.get(Blackboard.absolute_name("/", keys.KEYPOINTS))
+    assert [observation.camera for observation in captured] == ["wrist"]
+    assert fused.covariance_W is not None and fused.source == "fused"
+    seen = fused.confidence > 0
+    # One view: the fused covariance is its regularised covariance over its confidence, (c (S + s^2 I)^-1)^-1.
+    expected = np.eye(3) * (0.01**2 + 0.002**2) / fused.confidence[seen][:, None, None]
+    assert np.allclose(fused.covariance_W[seen], expected)
+    verify(path)
+    found = contents(path)
+    assert {"perception/wrist_view/crop", "world/cameras/wrist/mask", "world/cameras/wrist/crop_box"} <= set(found)
+
+
+def _geometric_segment(observation, category, expected_W=None, layout=None, fixtures=(), robot_parts=()):
+    """LearnedSegmenter.segment's signature, answered by the geometric segmenter."""
+    from kpam_bt.perception.segmentation import segment_object
+
+    return segment_object(observation, expected_W, layout=layout, fixtures=fixtures, robot_parts=robot_parts)

@@ -258,7 +258,13 @@ def run_trial(
     from kpam_bt.executive import run_tree
     from kpam_bt.manipulation.toolbox import Toolbox, ToolboxConfig
     from kpam_bt.skills.base import Resources
-    from kpam_bt.skills.perception_stage import ON_CAPTURE, ORACLE_GROUND_TRUTH, PERCEPTION_STAGE, perception_stage
+    from kpam_bt.skills.perception_stage import (
+        ON_CAPTURE,
+        ORACLE_GROUND_TRUTH,
+        PERCEPTION_STAGE,
+        load_networks,
+        perception_stage,
+    )
     from kpam_bt.trees import dataflow as keys
     from kpam_bt.world.scene_cmd import category_keypoints
 
@@ -274,6 +280,8 @@ def run_trial(
     with ExitStack() as stack:
         scratch = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="kpam_bt_trial_")))
         asset = trial_asset(task, seed, object_dir, scratch)
+        if stage.uses_networks:
+            load_networks(task.category)  # once per process; a missing checkpoint is a user error before the cell
         cell = stack.enter_context(trial_cell(task, asset, seed))
         toolbox = stack.enter_context(Toolbox.for_cell(cell, ToolboxConfig(seed=seed)))
         recorder = None
