@@ -18,6 +18,8 @@ from kpam_bt.errors import UserInputError
 
 TASKS_HELP = "a shipped task name (mug_on_shelf, mug_on_rack, shoe_on_rack) or a task YAML file"
 PERCEPTION_STAGES = ("learned", "oracle")
+START_POSES = ("upright", "lying", "any")  # kpam_bt.world.cell.OBJECT_POSES, not imported here (pybullet)
+START_POSE_HELP = "how the object starts on the table (default: the task's own scene.object_pose)"
 PERCEPTION_HELP = (
     "learned: the shipped segmentation and keypoint networks (default); oracle: an ablation that READS GROUND-TRUTH "
     "keypoints through the camera (the upper bound), with the geometric segmenter"
@@ -58,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--rerun", dest="rerun_path", help="write a recording of the trial to this .rrd file")
     run.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
     run.add_argument("--perception", choices=PERCEPTION_STAGES, default="learned", help=PERCEPTION_HELP)
+    run.add_argument("--start-pose", choices=START_POSES, help=START_POSE_HELP)
     run.set_defaults(run=_handler("kpam_bt.eval.trial_cmd:main"))
 
     evaluate = commands.add_parser("eval", help="run a campaign of trials and report success rates")
@@ -69,6 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--out", dest="out_dir", default="runs/eval")
     evaluate.add_argument("--json", action="store_true")
     evaluate.add_argument("--perception", choices=PERCEPTION_STAGES, action="append", dest="perception", help=PERCEPTION_HELP + " (repeatable: stages side by side)")
+    evaluate.add_argument("--start-pose", choices=START_POSES, help=START_POSE_HELP)
     evaluate.set_defaults(run=_handler("kpam_bt.eval.campaign_cmd:main"))
 
     solve = commands.add_parser("solve", help="solve a kPAM spec for T_action given world-frame keypoints")

@@ -1,4 +1,5 @@
-"""`kpam-bt run` and the trial runner: bad input exits 2 with one line; whole trials end to end (slow).
+"""`kpam-bt run` and the trial runner: bad input exits 2 with one line; the start-pose override; whole trials
+end to end (slow).
 
 The end-to-end trials run the real trees in the simulator and are judged in physics; each one
 takes 10 to 30 s on one core. Those that assert what the oracle stage measures (a hidden handle's
@@ -8,16 +9,21 @@ visibility) run on it; those on the learned stage skip until the shipped network
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import numpy as np
 import pytest
 from test_perception_stage import requires_models
 from test_trees_mocks import clean_blackboard  # noqa: F401 - autouse
 
 from kpam_bt import registry
-from kpam_bt.cli import main
+from kpam_bt.cli import START_POSES, main
+from kpam_bt.errors import UserInputError
+from kpam_bt.eval.campaign import run_campaign
 from kpam_bt.eval.trial import run_trial
+from kpam_bt.world.cell import OBJECT_POSES, Cell
 
-RUN_KEYS = {"task", "seed", "tree", "object", "success", "failure_reason", "metrics", "timings", "recoveries", "perception"}
+RUN_KEYS = {"task", "seed", "tree", "object", "start_pose", "success", "failure_reason", "metrics", "timings", "recoveries", "perception"}
 
 
 @pytest.mark.parametrize(
@@ -41,6 +47,44 @@ def test_an_object_of_another_category_exits_2(tmp_path, capsys):
     assert "category: 'shoe' does not fit task 'mug_on_shelf', whose category is 'mug'" in err
 
 
+@pytest.mark.parametrize("command", [["run", "mug_on_shelf"], ["eval", "mug_on_shelf"]])
+def test_a_bad_start_pose_exits_2_with_one_line_naming_the_choices(command, capsys):
+    assert START_POSES == OBJECT_POSES  # the command line's choices are the cell's
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command, "--start-pose", "sideways"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "'sideways'" in err and all(f"'{pose}'" in err for pose in OBJECT_POSES)
+
+
+def test_a_bad_start_pose_is_one_user_error_before_anything_is_built_or_written(tmp_path):
+    with pytest.raises(UserInputError, match=r"--start-pose: 'sideways' is not a start pose \(any, lying, upright\)") as info:
+        run_trial("mug_on_shelf", 0, perception="oracle", object_pose="sideways")
+    assert len(info.value.problems) == 1
+    with pytest.raises(UserInputError, match="'sideways' is not a start pose"):
+        run_campaign("mug_on_shelf", trials=1, perception=["oracle"], object_pose="sideways", out_dir=tmp_path)
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_campaign_from_another_start_pose_is_written_beside_the_tasks_own(tmp_path, monkeypatch):
+    from kpam_bt.eval import campaign
+
+    def scripted_trial(spec):  # stands in for run_trial: what the campaign hands a trial comes back in its result
+        return {
+            "object": Path(spec.object_dir).name, "start_pose": spec.object_pose, "success": True, "failure_reason": None,
+            "recoveries": [], "perception": {"stage": spec.perception, "first": None, "reperceived": None},
+            "timings": {"total_s": 1.0, "sim_time_s": 2.0},
+        }
+
+    monkeypatch.setattr(campaign, "_run", scripted_trial)
+    for pose in (None, "lying"):
+        run_campaign("mug_on_shelf", trials=1, perception=["oracle"], object_pose=pose, out_dir=tmp_path)
+    for pose, suffix in (("upright", ""), ("lying", "@lying")):
+        assert json.loads((tmp_path / f"summary{suffix}.json").read_text())["start_pose"] == pose
+        log = (tmp_path / "oracle" / f"mug_on_shelf{suffix}" / "trials.jsonl").read_text().splitlines()
+        assert [json.loads(line)["start_pose"] for line in log] == [pose]
+
+
 RECORDED = [
     "world/robot/panda_hand", "world/objects/mug_test_0002", "world/cameras/wrist", "world/cameras/fixed/rgb",
     "world/cameras/wrist/mask", "world/cameras/fixed/mask", "world/perception/wrist_view", "world/perception/fixed_in_hand",
@@ -61,6 +105,7 @@ def run_json_and_recording(stage: str, tmp_path, capsys) -> tuple[dict, dict]:
     assert RUN_KEYS <= set(result)
     assert result["success"] is True and result["failure_reason"] is None, result["failure_reason"]
     assert result["object"] == "mug_test_0002" and result["tree"] == "mug_on_shelf"
+    assert result["start_pose"] == "upright"  # the task's own
     assert result["metrics"]["bottom_center_error_m"] < 0.05 and result["timings"]["sim_time_s"] > 5.0
     perception = result["perception"]
     assert perception["stage"] == stage
@@ -104,6 +149,23 @@ def test_the_mug_on_shelf_tree_succeeds(seed):
     result = run_trial("mug_on_shelf", seed, perception="oracle")
     assert result.success, (result.failure_reason, result.recoveries)
     assert result.metrics["robot_contact"] == 0.0 and result.metrics["tilt_rad"] < 0.1
+
+
+@pytest.mark.slow
+def test_a_mug_on_shelf_trial_from_a_lying_start_starts_lying_records_it_and_stands_the_mug_on_the_shelf(monkeypatch):
+    drop_object, starts_X_WO = Cell.drop_object, []
+
+    def noted_drop(cell, *args, **kwargs):  # the resting pose the simulator settled the dropped mug in
+        starts_X_WO.append(drop_object(cell, *args, **kwargs))
+        return starts_X_WO[-1]
+
+    monkeypatch.setattr(Cell, "drop_object", noted_drop)
+    result = run_trial("mug_on_shelf", 2, perception="oracle", object_pose="lying")
+    (X_WO,) = starts_X_WO
+    assert abs(X_WO[2, 2]) < 0.3, X_WO  # the mug's axis (its z) within 17 deg of horizontal after the drop
+    assert result.start_pose == "lying" and result.as_dict()["start_pose"] == "lying"
+    assert result.success, (result.failure_reason, result.recoveries)
+    assert result.metrics["tilt_rad"] < 0.1  # ... and upright on the shelf at the end
 
 
 @pytest.mark.slow

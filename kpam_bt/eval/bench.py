@@ -1,8 +1,11 @@
 """`kpam-bt bench trial [--count N] [--seed S] [--json]`: where a trial's wall time goes, per shipped task.
 
-Runs N seeds (default 3) of each shipped task with its own tree, one after another in this
-process, and reports medians: total wall time, cell build, ticking, simulated time, the
-real-time factor (simulated / wall) and each skill's time. With --json the last line is
+Runs N seeds (default 3) of each shipped task with its own tree and start pose, one after
+another in this process, on the learned perception stage (run_trial's default: the shipped
+networks, kpam_bt/models/*.pt, so skill times include their inference on one torch thread; a
+missing checkpoint exits 2 at the first trial, before its cell is built), and reports medians:
+total wall time, cell build, ticking, simulated time, the real-time factor (simulated / wall)
+and each skill's time. With --json the last line is
 ``{"tasks": {TASK: {"trials", "successes", "median_total_s", "median_build_s", "median_ticking_s",
 "median_sim_time_s", "real_time_factor", "median_skill_s": {SKILL: s}}}}``.
 """

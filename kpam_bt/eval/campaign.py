@@ -2,13 +2,20 @@
 
     summary = run_campaign("mug_on_rack", trials=20, trees=["mug_on_rack", "mug_on_rack_pose"],
                            perception=["learned", "oracle"], workers=2)
+    summary = run_campaign("mug_on_shelf", trials=20, object_pose="lying")   # the task's mugs, started on their side
 
 Trial i of a campaign uses seed i and object i: the category's test-split instance i (generated
 once into ``<out>/objects``), or the i-th asset directory of ``objects_dir`` (cycled). Every
 (tree, stage) sees the same objects and seeds, so they are compared side by side. Each trial's
 run JSON is appended to ``<out>/<stage>/<tree>/trials.jsonl`` as it ends (those files are opened,
 and truncated, only once every input is validated and the stage's networks load);
-``<out>/summary.json`` is written atomically at the end. Workers are separate processes (py_trees'
+``<out>/summary.json`` is written atomically at the end.
+
+`object_pose` overrides the task's start pose for every trial (kpam_bt.eval.trial.with_start_pose).
+The summary records the pose used (``start_pose``); a pose other than the task's own adds
+``@<pose>`` to the run folders and the summary (``<out>/<stage>/<tree>@lying/trials.jsonl``,
+``<out>/summary@lying.json``), so campaigns of one task from different starts share an out
+folder (and its generated objects) without overwriting each other. Workers are separate processes (py_trees'
 blackboard is global to a process).
 """
 
@@ -38,6 +45,7 @@ class TrialSpec:
     perception: str
     seed: int
     object_dir: str
+    object_pose: str
 
 
 def campaign_objects(task_name: str, trials: int, out_dir: Path, objects_dir: str | Path | None) -> list[ObjectAsset]:
@@ -68,7 +76,10 @@ def _generated(category: Any, index: int, out_dir: Path) -> Path:
 def _run(spec: TrialSpec) -> dict[str, Any]:
     from kpam_bt.eval.trial import run_trial
 
-    return run_trial(spec.task, spec.seed, tree=spec.tree, object_dir=spec.object_dir, perception=spec.perception).as_dict()
+    return run_trial(
+        spec.task, spec.seed, tree=spec.tree, object_dir=spec.object_dir, perception=spec.perception,
+        object_pose=spec.object_pose,
+    ).as_dict()
 
 
 def _results(specs: Sequence[TrialSpec], workers: int) -> Iterator[tuple[TrialSpec, dict[str, Any]]]:
@@ -133,16 +144,22 @@ def run_campaign(
     objects_dir: str | Path | None = None,
     out_dir: str | Path = "runs/eval",
     on_result=None,
+    object_pose: str | None = None,
 ) -> dict[str, Any]:
-    """Run `trials` trials per (tree, perception stage; default ``learned``); returns ``{"task", "trials",
-    "perception": {stage: {"reads_ground_truth", "trees": {tree: summary}}}}`` (also written to summary.json)."""
+    """Run `trials` trials per (tree, perception stage; default ``learned``), from `object_pose` (default: the
+    task's own); returns ``{"task", "start_pose", "trials", "perception": {stage: {"reads_ground_truth",
+    "trees": {tree: summary}}}}`` (also written to summary.json, or summary@<pose>.json; see the module)."""
+    from kpam_bt.eval.trial import with_start_pose
     from kpam_bt.skills.perception_stage import DEFAULT_STAGE, load_networks, perception_stage
 
     if trials < 1:
         raise UserInputError(f"--trials {trials}: must be at least 1")
     if workers < 1:
         raise UserInputError(f"--workers {workers}: must be at least 1")
-    task = load_task(task_name)
+    own = load_task(task_name)
+    task = with_start_pose(own, object_pose)
+    start_pose = task.scene.object_pose
+    suffix = "" if start_pose == own.scene.object_pose else f"@{start_pose}"
     trees = list(dict.fromkeys(trees or [task.tree]))
     stages = [perception_stage(name) for name in dict.fromkeys(perception or [DEFAULT_STAGE])]
     for tree in trees:
@@ -154,12 +171,15 @@ def run_campaign(
     assets = campaign_objects(task_name, trials, out, objects_dir)
     runs = [(stage.name, tree) for stage in stages for tree in trees]
     specs = [
-        TrialSpec(task_name, tree, stage, seed, str(assets[seed].directory)) for stage, tree in runs for seed in range(trials)
+        TrialSpec(task_name, tree, stage, seed, str(assets[seed].directory), start_pose)
+        for stage, tree in runs
+        for seed in range(trials)
     ]
     logs = {}
     for stage, tree in runs:
-        (out / stage / tree).mkdir(parents=True, exist_ok=True)
-        logs[stage, tree] = (out / stage / tree / "trials.jsonl").open("w")
+        folder = out / stage / f"{tree}{suffix}"
+        folder.mkdir(parents=True, exist_ok=True)
+        logs[stage, tree] = (folder / "trials.jsonl").open("w")
     results: dict[tuple[str, str], list[dict[str, Any]]] = {run: [] for run in runs}
     try:
         for spec, result in _results(specs, workers):
@@ -174,6 +194,7 @@ def run_campaign(
     tags = {asset.name: tuple(asset.tags) for asset in assets}
     summary = {
         "task": task.name,
+        "start_pose": start_pose,
         "trials": trials,
         "perception": {
             stage.name: {
@@ -183,7 +204,7 @@ def run_campaign(
             for stage in stages
         },
     }
-    staging = out / ".summary.json.tmp"
+    staging = out / f".summary{suffix}.json.tmp"
     staging.write_text(json.dumps(summary, indent=2))
-    staging.replace(out / "summary.json")
+    staging.replace(out / f"summary{suffix}.json")
     return summary

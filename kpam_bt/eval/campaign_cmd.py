@@ -1,6 +1,7 @@
-"""`kpam-bt eval TASK [--trials N] [--workers K] [--tree NAME ...] [--perception STAGE ...] [--objects DIR] [--out DIR] [--json]`.
+"""`kpam-bt eval TASK [--trials N] [--workers K] [--tree NAME ...] [--perception STAGE ...] [--start-pose POSE] [--objects DIR] [--out DIR] [--json]`.
 
-Every (tree, perception stage) runs on the same seeds and objects; the table has one row for each.
+Every (tree, perception stage) runs on the same seeds and objects, from the same kind of start pose
+(default: the task's own); the table has one row for each.
 """
 
 from __future__ import annotations
@@ -29,9 +30,12 @@ def _errors(medians: dict) -> str:
 def main(args: argparse.Namespace) -> int:
     summary = run_campaign(
         args.task, trials=args.trials, trees=args.trees, perception=args.perception, workers=args.workers,
-        objects_dir=args.objects_dir, out_dir=args.out_dir, on_result=_progress,
+        objects_dir=args.objects_dir, out_dir=args.out_dir, on_result=_progress, object_pose=args.start_pose,
     )
-    print(f"\n{summary['task']}: {summary['trials']} trials per tree and perception stage (results in {args.out_dir})")
+    print(
+        f"\n{summary['task']}, {summary['start_pose']} start: {summary['trials']} trials per tree and perception stage "
+        f"(results in {args.out_dir})"
+    )
     print(
         "| tree | perception | success | by tag | recoveries fired (trials with any) "
         "| median keypoint error at perception [mm] | median trial [s] |\n|---|---|---|---|---|---|---|"

@@ -2,11 +2,14 @@
 
     result = run_trial("mug_on_rack", seed=3)             # the task's own tree, test instance 3, learned perception
     result = run_trial("mug_on_rack", 3, perception="oracle")   # the ablation that reads ground truth
+    result = run_trial("mug_on_shelf", 3, object_pose="lying")  # the task's mug, started on its side
     result.as_dict()                                      # the run JSON of DESIGN.md
 
 The seed fixes everything: the object (the category's test-split instance with index = seed,
 unless an asset directory is given), its start pose on the table, the cameras' depth noise, the
-sampling planner's stream and the oracle detector's noise. The perception stage (``learned`` or
+sampling planner's stream and the oracle detector's noise. The kind of start pose (``upright``,
+``lying``, ``any``: kpam_bt.world.cell.OBJECT_POSES) is the task's ``scene.object_pose`` unless
+`object_pose` overrides it, so one task runs from other starts without a new task file. The perception stage (``learned`` or
 ``oracle``, kpam_bt/skills/perception_stage.py) reaches the skills in ``Resources.extras``, so
 one tree serves every stage. The tree never reads ground truth; the trial hands it to the oracle
 stage only (as a callable in ``Resources.extras``) and uses it itself after the tree ends: the
@@ -16,7 +19,7 @@ true pose at every capture; the object does not move between a perception round 
 
 A task failure is a result (``success`` false, ``failure_reason`` from the failing skill's error
 report, or from the judge when the tree finished but the physics check fails). Bad input (an
-unknown task, tree or asset directory, a tree for another category) raises a `UserInputError`.
+unknown task, tree, start pose or asset directory, a tree for another category) raises a `UserInputError`.
 A recording is written only when `rerun_path` is given, atomically (kpam_bt/viz/recorder.py).
 """
 
@@ -26,14 +29,14 @@ import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import ExitStack
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from kpam_bt import registry
-from kpam_bt.errors import AssetError, SpecError
+from kpam_bt.errors import AssetError, SpecError, UserInputError, choices
 from kpam_bt.task import Task, load_task
 
 DEFAULT_TICK_BUDGET = 4000  # ticks; a motion tick is 0.1 s of simulated time
@@ -48,6 +51,7 @@ JUDGE = "judge"
 class TrialResult:
     """One trial's run JSON (DESIGN.md): what ran, whether it succeeded and why not, metrics, timings, recoveries.
 
+    `start_pose` is the kind of start pose the object was dropped in (the task's own or the override).
     `failure_reason` is None on success, else ``{"code", "message", "skill"}``; `metrics` are the
     judge's (SI units); `timings` are seconds unless a key says ``_ms``; `recoveries` lists every
     recovery that fired (``{"name", "code", "skill", "message"}``), in order. `perception` is
@@ -61,6 +65,7 @@ class TrialResult:
     seed: int
     tree: str
     object: str
+    start_pose: str
     success: bool
     failure_reason: dict[str, str] | None
     metrics: dict[str, float]
@@ -71,6 +76,19 @@ class TrialResult:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def with_start_pose(task: Task, object_pose: str | None, where: str = "--start-pose") -> Task:
+    """`task` with its object dropped in `object_pose` (kpam_bt.world.cell.OBJECT_POSES; None keeps the task's own).
+
+    An unknown pose is a UserInputError naming `where` and the choices."""
+    if object_pose is None:
+        return task
+    from kpam_bt.world.cell import OBJECT_POSES
+
+    if object_pose not in OBJECT_POSES:
+        raise UserInputError(f"{where}: '{object_pose}' is not a start pose {choices(OBJECT_POSES)}")
+    return replace(task, scene=replace(task.scene, object_pose=object_pose))
 
 
 def trial_asset(task: Task, seed: int, object_dir: str | Path | None, scratch: Path):
@@ -246,8 +264,11 @@ def run_trial(
     timeout_s: float = DEFAULT_TIMEOUT_S,
     tree_options: Mapping[str, Any] | None = None,
     perception: str = "learned",
+    object_pose: str | None = None,
 ) -> TrialResult:
     """Run one trial of a task (a shipped name or a task file) with `tree` (default: the task's own).
+
+    `object_pose` overrides the task's start pose (`with_start_pose`); the result records the one used.
 
     `tree_options` are passed to the tree builder (TreeOptions fields, e.g. ``max_new_views``).
     `perception` names the perception stage (kpam_bt.skills.perception_stage.STAGES); with
@@ -274,7 +295,7 @@ def run_trial(
         import torch
 
         torch.set_num_threads(1)
-    task = load_task(task_name_or_path)
+    task = with_start_pose(load_task(task_name_or_path), object_pose)
     tree_name = tree or task.tree
     root = registry.load("tree", tree_name)(task, **dict(tree_options or {}))
     with ExitStack() as stack:
@@ -332,6 +353,7 @@ def run_trial(
         seed=seed,
         tree=tree_name,
         object=asset.name,
+        start_pose=task.scene.object_pose,
         success=failure is None,
         failure_reason=failure,
         metrics=metrics,

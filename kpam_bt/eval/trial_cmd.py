@@ -1,6 +1,7 @@
-"""`kpam-bt run TASK [--seed N] [--tree NAME] [--object DIR] [--perception {learned,oracle}] [--rerun FILE.rrd] [--json]`.
+"""`kpam-bt run TASK [--seed N] [--tree NAME] [--object DIR] [--perception {learned,oracle}] [--start-pose {upright,lying,any}] [--rerun FILE.rrd] [--json]`.
 
-One trial end to end, with the perception stage named (default learned; oracle reads ground truth).
+One trial end to end, with the perception stage named (default learned; oracle reads ground truth)
+and the object's start pose (default: the task's own ``scene.object_pose``).
 
 Prints what ran and how it ended; with --json the last line is the run JSON (DESIGN.md). A task
 failure exits 0 (it is a result); bad input exits 2 (kpam_bt.cli turns the UserInputError into
@@ -18,11 +19,11 @@ from kpam_bt.eval.trial import run_trial
 def main(args: argparse.Namespace) -> int:
     result = run_trial(
         args.task, args.seed, tree=args.tree, object_dir=args.object_dir, rerun_path=args.rerun_path,
-        perception=args.perception,
+        perception=args.perception, object_pose=args.start_pose,
     )
     reason = result.failure_reason
     outcome = "success" if reason is None else f"FAILED: {reason['code']} from {reason['skill']}: {reason['message']}"
-    print(f"kpam-bt run: {result.task} seed {result.seed}, tree {result.tree}, object {result.object}: {outcome}")
+    print(f"kpam-bt run: {result.task} seed {result.seed}, tree {result.tree}, object {result.object}, {result.start_pose} start: {outcome}")
     for record in result.recoveries:
         print(f"  recovery '{record['name']}' on {record['code']} from {record['skill']}: {record['message']}")
     print(
