@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from kpam_bt.errors import UserInputError, choices
+from kpam_bt.errors import KpamBtError, UserInputError, choices
 from kpam_bt.perception.data.format import (
     CATEGORY_IDS,
     FORMAT,
@@ -122,17 +122,17 @@ def render_shard(job: ShardJob, on_frame: Callable[[], None] = lambda: None) -> 
     return {"file": path.name, "frames": len(stored), "sha256": digest, "view_counts": {k: views[k] for k in VIEW_KINDS}}
 
 
-_progress_queue: Any = None
+def _worker(jobs: Any, events: Any) -> None:
+    """A worker process: render shards from `jobs` until None, reporting ("frame",), ("shard", entry) or ("error", text)."""
+    import traceback
 
-
-def _init_worker(queue: Any) -> None:
-    global _progress_queue
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates the pool
-    _progress_queue = queue
-
-
-def _render_in_worker(job: ShardJob) -> dict[str, Any]:
-    return render_shard(job, lambda: _progress_queue.put(1))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates the workers
+    for job in iter(jobs.get, None):
+        try:
+            events.put(("shard", render_shard(job, lambda: events.put(("frame",)))))
+        except Exception:
+            events.put(("error", traceback.format_exc()))
+            return
 
 
 def check_inputs(category: str, split: str, count: int, seed: int, workers: int) -> None:
@@ -256,23 +256,33 @@ def generate_dataset(
 
 
 def _render_in_pool(jobs: list[ShardJob], workers: int, bar: Any, on_shard: Callable[[dict[str, Any]], Any]) -> None:
-    """Render the jobs in `workers` forked processes; Ctrl-C terminates them (complete shards stay)."""
+    """Render the jobs in `workers` forked processes; any exit (Ctrl-C, a worker's error) terminates them."""
     context = multiprocessing.get_context("fork")
-    queue = context.Queue()
-    pool = context.Pool(workers, initializer=_init_worker, initargs=(queue,))
+    job_queue, events = context.Queue(), context.Queue()
+    for job in [*jobs, *[None] * workers]:
+        job_queue.put(job)
+    processes = [context.Process(target=_worker, args=(job_queue, events), daemon=True) for _ in range(workers)]
+    for process in processes:
+        process.start()
     try:
-        pending = [pool.apply_async(_render_in_worker, (job,)) for job in jobs]
-        while pending:
+        remaining = len(jobs)
+        while remaining:
             try:
-                bar.update(queue.get(timeout=0.2))
+                event = events.get(timeout=1.0)
             except Empty:
-                pass
-            for result in [r for r in pending if r.ready()]:
-                pending.remove(result)
-                on_shard(result.get())
-        pool.close()
-    except BaseException:
-        pool.terminate()
-        raise
+                dead = [process.exitcode for process in processes if process.exitcode not in (None, 0)]
+                if dead:
+                    raise KpamBtError(f"a data worker died (exit code {dead[0]})") from None
+                continue
+            if event[0] == "frame":
+                bar.update(1)
+            elif event[0] == "shard":
+                on_shard(event[1])
+                remaining -= 1
+            else:
+                raise KpamBtError(f"a data worker failed:\n{event[1]}")
     finally:
-        pool.join()
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+            process.join(timeout=5.0)
