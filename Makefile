@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast clean
+.PHONY: demo test test-fast clean models
 
 $(STAMP): pyproject.toml $(wildcard plugins/*/pyproject.toml)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -25,3 +25,20 @@ test-fast: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+
+# Every shipped perception model from nothing (about an hour on 2 CPU cores): labelled frames for
+# mug and shoe into data/ (gitignored), then the segmenter, the keypoint networks and the mankey
+# baselines into kpam_bt/models/ (each .pt with its .json card). MODEL_FRAMES frames per category.
+MODEL_FRAMES ?= 3000
+MODEL_DATA := data
+MODEL_DIR := kpam_bt/models
+
+models: $(STAMP)
+	@set -e; start=$$(date +%s); \
+	for c in mug shoe; do $(BIN)/kpam-bt data generate $$c --count $(MODEL_FRAMES) --out $(MODEL_DATA)/$$c --workers 2; done; \
+	$(BIN)/kpam-bt train segmentation --data $(MODEL_DATA)/mug --data $(MODEL_DATA)/shoe --out $(MODEL_DIR)/segmentation.pt; \
+	for c in mug shoe; do \
+		$(BIN)/kpam-bt train keypoints --category $$c --data $(MODEL_DATA)/$$c --out $(MODEL_DIR)/keypoints_$$c.pt; \
+		$(BIN)/kpam-bt train keypoints --category $$c --head mankey --data $(MODEL_DATA)/$$c --out $(MODEL_DIR)/mankey_$$c.pt; \
+	done; \
+	echo "make models: $$(( $$(date +%s) - start )) s wall time in all"
