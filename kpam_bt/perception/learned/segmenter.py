@@ -88,10 +88,13 @@ class LearnedSegmenter:
         if category not in CLASSES[1:]:
             raise ValueError(f"category '{category}' is none of {list(CLASSES[1:])}")
         frame = prep.network_frame(observation)
+        ours = CLASSES.index(category)
         with torch.inference_mode():
-            logits = F.interpolate(self._logits(frame), size=frame.depth_m.shape, mode="bilinear", align_corners=False)[0].numpy()
-        ours = logits[CLASSES.index(category)]
-        labelled = np.all([ours >= other for c, other in enumerate(logits) if c != CLASSES.index(category)], axis=0)
+            logits = self._logits(frame)
+            others = torch.cat([logits[:, :ours], logits[:, ours + 1 :]], dim=1).amax(dim=1, keepdim=True)
+            # the category's logit margin over the best other class, upsampled (one map, not one per class)
+            margin = F.interpolate(logits[:, ours : ours + 1] - others, size=frame.depth_m.shape, mode="bilinear", align_corners=False)
+        labelled = margin[0, 0].numpy() >= 0
         count, components, stats, _ = cv2.connectedComponentsWithStats(labelled.astype(np.uint8), connectivity=8)
         s = observation.depth.shape[1] // frame.depth_m.shape[1]
         parts = [*fixture_parts(layout, tuple(fixtures)), *robot_parts]
