@@ -60,6 +60,7 @@ def _atomic(path: Path, write) -> None:
     os.close(handle)
     try:
         write(temporary)
+        os.chmod(temporary, 0o644)  # mkstemp makes it private; a shipped model is read by every user
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)

@@ -28,8 +28,8 @@ from kpam_bt.perception.metrics import auroc, error_summary, expected_calibratio
 
 WIDTHS, BLOCKS = (16, 32, 64), (1, 1, 1)
 SCHEDULES = {
-    "votes": Schedule(steps=2400, batch=24, lr_max=3e-3, minutes=12.0),
-    "mankey": Schedule(steps=1200, batch=24, lr_max=3e-3, minutes=6.0),
+    "votes": Schedule(steps=4000, batch=24, lr_max=3e-3, minutes=12.0),
+    "mankey": Schedule(steps=2000, batch=24, lr_max=3e-3, minutes=6.0),
 }
 CROP_JITTER_SCALE = (1.15, 1.45)
 CROP_JITTER_SHIFT = 0.06  # of the crop's side

@@ -23,7 +23,7 @@ from kpam_bt.perception.learned.training import Schedule, TrainingRun, run, seed
 from kpam_bt.perception.metrics import mask_iou
 
 NETWORK = EncoderDecoderConfig(prep.SEGMENTER_CHANNELS, len(CLASSES), widths=(16, 24, 32, 48), blocks=(0, 1, 1, 1))
-SCHEDULE = Schedule(steps=2400, batch=12, lr_max=4e-3, minutes=8.0)
+SCHEDULE = Schedule(steps=2200, batch=12, lr_max=4e-3, minutes=8.0)
 VALIDATION_FRAMES = 96  # held-out frames scored at each progress update (all of them at the end)
 
 
