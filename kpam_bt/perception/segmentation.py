@@ -82,7 +82,7 @@ def inside_part(points_W: np.ndarray, part: Part, margin_m: float) -> np.ndarray
     return (radial <= part.cylinder_radius_m + margin_m) & along
 
 
-def _candidate_points(
+def candidate_points(
     points_W: np.ndarray, layout: CellLayout, parts: Sequence[Part], config: SegmentationConfig
 ) -> np.ndarray:
     """Which points are above the table, over it, below the workspace ceiling and outside every known part."""
@@ -130,7 +130,7 @@ def segment_object(
     depth = observation.depth
     valid = np.isfinite(depth) & (depth > 0)
     points_W = backproject(depth, observation.K, observation.X_WC, valid)
-    keep = _candidate_points(points_W, layout, [*fixture_parts(layout, tuple(fixtures)), *robot_parts], config)
+    keep = candidate_points(points_W, layout, [*fixture_parts(layout, tuple(fixtures)), *robot_parts], config)
     kept_W = points_W[keep]
     where = f"camera '{observation.camera}'"
     if len(kept_W) < config.min_cluster_points:

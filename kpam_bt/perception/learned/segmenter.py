@@ -28,7 +28,7 @@ from kpam_bt.perception.segmentation import (
     ObjectNotFoundError,
     Segmentation,
     SegmentationConfig,
-    _candidate_points,
+    candidate_points,
     fixture_parts,
 )
 from kpam_bt.world.camera import Observation
@@ -106,7 +106,7 @@ class LearnedSegmenter:
                 continue
             mask = np.kron(components == k, np.ones((s, s), bool)) & (depth > 0)
             points_W = backproject(depth, observation.K, observation.X_WC, mask)
-            keep = _candidate_points(points_W, layout, parts, self.config)
+            keep = candidate_points(points_W, layout, parts, self.config)
             if keep.sum() < MIN_COMPONENT_PIXELS:
                 continue
             rows, cols = np.nonzero(mask)
