@@ -1,6 +1,6 @@
 """Names to plugins: the entry-point groups that built-ins and plugin distributions register in.
 
-Three groups (see DESIGN.md): ``kpam_bt.skills`` (name -> Skill subclass), ``kpam_bt.trees``
+Three groups (docs/architecture.md, Extension points): ``kpam_bt.skills`` (name -> Skill subclass), ``kpam_bt.trees``
 (name -> builder(task, **kwargs) -> py_trees root) and ``kpam_bt.categories`` (name -> Category).
 A name registered twice is an error naming both distributions; an unknown name is an error
 listing the installed ones.

@@ -1,4 +1,4 @@
-"""The rerun recorder: atomic files that `rerun rrd verify` accepts, with DESIGN.md's entity layout."""
+"""The rerun recorder: atomic files that `rerun rrd verify` accepts, with the entity layout of docs/architecture.md."""
 
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
     result = run_trial("mug_on_rack", seed=3)             # the task's own tree, test instance 3, learned perception
     result = run_trial("mug_on_rack", 3, perception="oracle")   # the ablation that reads ground truth
     result = run_trial("mug_on_shelf", 3, object_pose="lying")  # the task's mug, started on its side
-    result.as_dict()                                      # the run JSON of DESIGN.md
+    result.as_dict()                                      # the run JSON of docs/architecture.md
 
 The seed fixes everything: the object (the category's test-split instance with index = seed,
 unless an asset directory is given), its start pose on the table, the cameras' depth noise, the
@@ -49,7 +49,7 @@ JUDGE = "judge"
 
 @dataclass(frozen=True)
 class TrialResult:
-    """One trial's run JSON (DESIGN.md): what ran, whether it succeeded and why not, metrics, timings, recoveries.
+    """One trial's run JSON (docs/architecture.md): what ran, whether it succeeded and why not, metrics, timings, recoveries.
 
     `start_pose` is the kind of start pose the object was dropped in (the task's own or the override).
     `failure_reason` is None on success, else ``{"code", "message", "skill"}``; `metrics` are the

@@ -3,7 +3,7 @@
 One trial end to end, with the perception stage named (default learned; oracle reads ground truth)
 and the object's start pose (default: the task's own ``scene.object_pose``).
 
-Prints what ran and how it ended; with --json the last line is the run JSON (DESIGN.md). A task
+Prints what ran and how it ended; with --json the last line is the run JSON (docs/architecture.md). A task
 failure exits 0 (it is a result); bad input exits 2 (kpam_bt.cli turns the UserInputError into
 one line per problem).
 """

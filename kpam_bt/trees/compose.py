@@ -1,6 +1,6 @@
 """The pick-and-place tree every task shares, its ablation variants, and the registered builder objects.
 
-Data flow (DESIGN.md; keys in `kpam_bt.trees.dataflow`), recoveries from the inside out::
+Data flow (docs/architecture.md, One trial; keys in `kpam_bt.trees.dataflow`), recoveries from the inside out::
 
     mug_on_rack {-}
         Pick and place (recoveries <= R)      regrasp on GRASP_FAILED | GRASP_LOST | UNREACHABLE:

@@ -1,4 +1,4 @@
-"""The blackboard keys of the pick-and-place data flow (DESIGN.md), in one place.
+"""The blackboard keys of the pick-and-place data flow (docs/architecture.md, One trial), in one place.
 
 Skills declare ports with these keys as defaults; a tree remaps a port only where its data
 flows differently (e.g. the single-view variant perceives straight into ``keypoints``). Types

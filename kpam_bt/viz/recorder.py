@@ -1,6 +1,6 @@
 """A rerun recording of the cell and of a trial, written to an .rrd file (every rerun call lives in kpam_bt/viz).
 
-Entity layout (DESIGN.md):
+Entity layout (docs/architecture.md, Rerun layout):
 
     /                       static: RIGHT_HAND_Z_UP, AnnotationContext (class id per category,
                             keypoint id per keypoint name)

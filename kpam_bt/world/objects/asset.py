@@ -1,6 +1,6 @@
 """Object asset directories: ``object.yaml`` beside its meshes, loaded and checked into an ObjectAsset.
 
-``object.yaml`` fields (see DESIGN.md): ``category`` (an installed category), ``name`` (default:
+``object.yaml`` fields (docs/architecture.md, Object asset): ``category`` (an installed category), ``name`` (default:
 the folder name), ``keypoints`` (exactly the category's names, object frame O, metres),
 ``visual`` (a mesh file), ``collision`` (optional list of OBJ files, each one or more convex
 ``o`` groups; omitted -> the visual mesh is decomposed with CoACD on load, cached by mesh hash),

@@ -15,7 +15,7 @@ class Category:
     """What a category plugin registers under ``kpam_bt.categories``.
 
     `generate(split, index, out_dir)` writes one instance as an asset directory (object.yaml
-    beside its meshes, see DESIGN.md) and returns that directory. It is deterministic: the same
+    beside its meshes, see docs/architecture.md) and returns that directory. It is deterministic: the same
     split and index always give the same instance, and no instance is in both splits.
     """
 
