@@ -38,6 +38,7 @@ class RePerceive(MotionSkill):
         segmenter: str = "stage"  # 'stage' (the run's perception stage's), or learned | geometric (the fallback)
         detector: str = "stage"  # 'stage' (the run's perception stage's), or network | oracle (reads ground truth)
         threshold: float = 0.5  # [1] keypoints seen at least this confidently are measured
+        max_slip_m: float = 0.04  # a measured keypoint farther than this from where the grasp predicts it is an outlier
         yaw_offsets_deg: tuple[float, ...] = (0.0, 45.0, -45.0, 90.0, -90.0, 180.0)  # turns tried, from the facing one
 
     INPUT_PORTS = {
@@ -123,17 +124,27 @@ class RePerceive(MotionSkill):
         record_look(self.resources.recorder, f"{self.config.camera}_in_hand", self.task.category, view)
         X_WT1, X_WT0 = tool_pose_now(self.toolbox), self.grasp.X_WT_grasp
         held = self.grasp.held
-        measured = {
+        predicted_W = held.keypoints_W(X_WT1)
+        confident = {
             name: p_W
             for name, p_W in view.keypoints.as_dict().items()
             if view.keypoints.confidence_of([name])[name] >= self.config.threshold and name in held.keypoints_O
         }
+        # Validation gate: the object cannot have slipped in the closed hand by more than max_slip_m since the
+        # grasp, so a keypoint measured farther than that from its prediction is a detection error (e.g. toe and
+        # heel swapped), not a correction.
+        measured = {
+            name: p_W for name, p_W in confident.items() if np.linalg.norm(p_W - predicted_W[name]) <= self.config.max_slip_m
+        }
+        rejected = sorted(set(confident) - set(measured))
         try:
             keypoints_W = held.moved(measured, X_WT1).keypoints_W(X_WT1)
             how = f"rigid fit to {len(measured)} keypoints"
         except HeldObjectError:
-            keypoints_W = {**held.keypoints_W(X_WT1), **measured}
+            keypoints_W = {**predicted_W, **measured}
             how = f"{len(measured)} keypoints measured, the rest predicted from the grasp"
+        if rejected:
+            how += f" ({', '.join(rejected)} rejected: over {100 * self.config.max_slip_m:g} cm from the grasp's prediction)"
         confidence = {name: c for name, c in view.keypoints.confidence_of().items() if name in measured}
         self._set_output(keys.PERCEPTION_LOG, perception_log_with(self, "reperceived", keypoints_W, confidence))
         planned = self.get_input(keys.KPAM_SOLUTION)
