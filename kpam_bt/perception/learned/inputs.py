@@ -58,11 +58,21 @@ class CropBox:
         return (np.arange(size) + 0.5) * self.side / size - 0.5
 
 
+_LAST_FRAME: list[tuple[Observation, Frame]] = []  # the latest observation's frame: segmenter and detector share it
+
+
 def network_frame(observation: Observation) -> Frame:
-    """The observation at NETWORK_SIZE (a wrist capture passes through, the fixed camera's 640 x 480 halves)."""
+    """The observation at NETWORK_SIZE (a wrist capture passes through, the fixed camera's 640 x 480 halves).
+
+    The latest observation's frame is kept, so the segmenter and then the detector of one look reduce it once.
+    """
+    if _LAST_FRAME and _LAST_FRAME[0][0] is observation:
+        return _LAST_FRAME[0][1]
     depth = np.nan_to_num(np.asarray(observation.depth, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     rgb, depth_m, K = at_network_resolution(np.asarray(observation.rgb), depth, observation.K)
-    return Frame(rgb, depth_m, K, np.asarray(observation.X_WC, float))
+    frame = Frame(rgb, depth_m, K, np.asarray(observation.X_WC, float))
+    _LAST_FRAME[:] = [(observation, frame)]
+    return frame
 
 
 def mask_at_network_resolution(mask: np.ndarray, frame: Frame) -> np.ndarray:
