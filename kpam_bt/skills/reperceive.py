@@ -8,9 +8,11 @@ from typing import Any
 
 import numpy as np
 from py_trees.common import Status
-from py_trees.ports import PortInformation
+from py_trees.ports import NoDataAvailable, PortInformation
 
 from kpam_bt.kpam.solution import KpamSolution
+from kpam_bt.perception.fusion import COVARIANCE_FLOOR_M
+from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.grasp import ExecutedGrasp
 from kpam_bt.skills.motion_skill import MotionSkill
@@ -39,11 +41,17 @@ class RePerceive(MotionSkill):
         detector: str = "stage"  # 'stage' (the run's perception stage's), or network | oracle (reads ground truth)
         threshold: float = 0.5  # [1] keypoints seen at least this confidently are measured
         max_slip_m: float = 0.04  # a measured keypoint farther than this from where the grasp predicts it is an outlier
+        slip_sigma_m: float = 0.005  # [m] prior spread of the object's slip in the hand since the grasp
+        in_hand_sigma_m: float = 0.012  # [m] isotropic error of an in-hand detection beyond its predicted spread
+        covariance_floor_m: float = COVARIANCE_FLOOR_M  # [m] isotropic sigma added to each predicted covariance
         yaw_offsets_deg: tuple[float, ...] = (0.0, 45.0, -45.0, 90.0, -90.0, 180.0)  # turns tried, from the facing one
 
     INPUT_PORTS = {
         keys.KPAM_SOLUTION: PortInformation(KpamSolution, description="the action solved before the grasp: " + KPAM_SOLUTION_DOC),
         keys.GRASP: PortInformation(ExecutedGrasp, description="the executed grasp and the held object"),
+        keys.KEYPOINTS: PortInformation(
+            KeypointEstimate, required=False, description="the fused keypoints the action was solved from (their covariance)"
+        ),
     }
     OUTPUT_PORTS = {
         keys.ACTION: PortInformation(KpamSolution, description="the corrected action: " + KPAM_SOLUTION_DOC),
@@ -109,6 +117,36 @@ class RePerceive(MotionSkill):
         self.failures.append(failure.reason or failure.code.name)
         return self._next_motion()
 
+    def _fused_with_prediction(
+        self, view: KeypointEstimate, measured: dict[str, np.ndarray], predicted_W: dict[str, np.ndarray], X_W1W0: np.ndarray
+    ) -> bool:
+        """Replace each measured keypoint by its fusion with the grasp's prediction, in information form:
+
+            p = (S_m^-1 + S_p^-1)^-1 (S_m^-1 p_m + S_p^-1 p_p),
+
+        S_m the network's covariance of the in-hand view plus in_hand_sigma_m^2 I (the fixed camera sees the held
+        object from 0.7 m, past the fingers: `kpam-bt bench perception` measures its in-hand errors at about a
+        centimetre, more than the votes' spread says), S_p the covariance of the keypoints the action
+        was solved from, turned with the hand since the grasp (R S R^T, R the rotation of X_W1W0), plus the
+        slip prior; both get the isotropic floor. Whether it fused (both estimates carry covariances).
+        """
+        try:
+            first = self.get_input(keys.KEYPOINTS)
+        except NoDataAvailable:
+            return False
+        if view.covariance_W is None or first is None or first.covariance_W is None:
+            return False
+        R = X_W1W0[:3, :3]
+        floor = self.config.covariance_floor_m**2 * np.eye(3)
+        for name in measured:
+            S_m = view.covariance_W[view.index(name)] + floor + self.config.in_hand_sigma_m**2 * np.eye(3)
+            S_p = R @ first.covariance_W[first.index(name)] @ R.T + floor + self.config.slip_sigma_m**2 * np.eye(3)
+            if not (np.all(np.isfinite(S_m)) and np.all(np.isfinite(S_p))):
+                continue
+            W_m, W_p = np.linalg.inv(S_m), np.linalg.inv(S_p)
+            measured[name] = np.linalg.solve(W_m + W_p, W_m @ measured[name] + W_p @ predicted_W[name])
+        return True
+
     def done(self) -> Status:
         from kpam_bt.manipulation.held import HeldObjectError
         from kpam_bt.manipulation.stages import tool_pose_now
@@ -137,12 +175,15 @@ class RePerceive(MotionSkill):
             name: p_W for name, p_W in confident.items() if np.linalg.norm(p_W - predicted_W[name]) <= self.config.max_slip_m
         }
         rejected = sorted(set(confident) - set(measured))
+        fused = self._fused_with_prediction(view.keypoints, measured, predicted_W, X_WT1 @ inv(X_WT0))
         try:
             keypoints_W = held.moved(measured, X_WT1).keypoints_W(X_WT1)
             how = f"rigid fit to {len(measured)} keypoints"
         except HeldObjectError:
             keypoints_W = {**predicted_W, **measured}
             how = f"{len(measured)} keypoints measured, the rest predicted from the grasp"
+        if fused:
+            how += ", each fused with the grasp's prediction by covariance"
         if rejected:
             how += f" ({', '.join(rejected)} rejected: over {100 * self.config.max_slip_m:g} cm from the grasp's prediction)"
         confidence = {name: c for name, c in view.keypoints.confidence_of().items() if name in measured}
