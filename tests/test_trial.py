@@ -222,9 +222,12 @@ def test_each_task_succeeds_on_the_learned_stage(task, seed):
 @pytest.mark.slow
 @requires_models
 def test_the_network_is_unsure_of_a_hidden_handle_and_the_viewpoint_recovery_fires():
-    # Seen from home, mug 0's handle is behind its body: the network's own calibrated confidence in it is low, so
-    # CheckKeypointConfidence fails LOW_CONFIDENCE and the wrist camera moves to another viewpoint.
-    result = run_trial("mug_on_shelf", 0, perception="learned")
+    # Mug 15, started lying on its side, shows the home camera no handle: the network's own calibrated confidence
+    # in handle_center is low (0.28), so CheckKeypointConfidence fails LOW_CONFIDENCE and the wrist camera moves to
+    # another viewpoint, from which the mug is put upright on the shelf. (Upright mugs' hidden handles the network
+    # places within 2 cm from the body's shape, confidently and rightly: on mug_on_shelf seeds 0-49 it fired no
+    # viewpoint recovery where the oracle's visibility model fired 18.)
+    result = run_trial("mug_on_shelf", 15, perception="learned", object_pose="lying")
     fired = [(record["name"], record["code"]) for record in result.recoveries]
     assert fired and fired[0] == ("next viewpoint", "LOW_CONFIDENCE")
     assert "handle_center" in result.recoveries[0]["message"]
