@@ -189,27 +189,8 @@ def make_detector(name: str, resources: Resources, skill: str, seed: int = 0) ->
 
 
 def robot_parts(cell: Any) -> list:
-    """Boxes the robot occupies now: per collision piece of every link, the box bounding its vertices in the
-    link's inertial frame, posed where the link is (its joint state; segmentation drops the points inside)."""
-    import pybullet as p
-
-    from kpam_bt.transforms import from_pos_quat, make_X
-    from kpam_bt.world.fixtures import Part
-
-    client, body = cell.client, cell.robot.body
-    parts = []
-    for link in range(-1, p.getNumJoints(body, physicsClientId=client)):
-        if link < 0:
-            X_WI = from_pos_quat(*p.getBasePositionAndOrientation(body, physicsClientId=client))
-        else:
-            X_WI = from_pos_quat(*p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=client)[:2])
-        for index in range(len(p.getCollisionShapeData(body, link, physicsClientId=client))):
-            _, vertices_I = p.getMeshData(body, link, collisionShapeIndex=index, physicsClientId=client)
-            if not vertices_I:
-                continue
-            lower, upper = np.min(vertices_I, axis=0), np.max(vertices_I, axis=0)
-            parts.append(Part(X_WI @ make_X(p=0.5 * (lower + upper)), half_extents_m=tuple(0.5 * (upper - lower))))
-    return parts
+    """Boxes the robot occupies now, posed by its joint state (kpam_bt.world.robot.Robot.collision_boxes)."""
+    return cell.robot.collision_boxes()
 
 
 @dataclass(frozen=True, eq=False)

@@ -62,12 +62,5 @@ class Release(MotionSkill):
 
     def _touched(self) -> list[str]:
         """The cell bodies the finger links touch now."""
-        import pybullet as p
-
-        from kpam_bt.world.robot import FINGER_JOINTS
-
-        robot, client = self.cell.robot.body, self.cell.client
-        touched = set()
-        for finger in FINGER_JOINTS:
-            touched |= {c[2] for c in p.getContactPoints(robot, linkIndexA=finger, physicsClientId=client)}
+        touched = self.cell.robot.finger_contact_bodies()
         return sorted(name for name, body in self.cell.bodies.items() if body in touched)

@@ -32,7 +32,8 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
-from kpam_bt.transforms import from_pos_quat
+from kpam_bt.transforms import from_pos_quat, make_X
+from kpam_bt.world.fixtures import Part
 
 PANDA_URDF = "franka_panda/panda.urdf"
 ARM_JOINTS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6)
@@ -185,3 +186,29 @@ class Robot:
         from kpam_bt.motion.kinematics import X_HT
 
         return self.X_WHand() @ X_HT
+
+    def collision_boxes(self) -> list[Part]:
+        """Boxes the robot occupies now: per collision piece of every link, the box bounding its vertices in the
+        link's inertial frame, posed where the link is (its own geometry and joint state, which a real robot knows
+        from its model; segmentation drops the points inside)."""
+        client, body = self.client, self.body
+        parts = []
+        for link in range(-1, p.getNumJoints(body, physicsClientId=client)):
+            if link < 0:
+                X_WI = from_pos_quat(*p.getBasePositionAndOrientation(body, physicsClientId=client))
+            else:
+                X_WI = from_pos_quat(*p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=client)[:2])
+            for index in range(len(p.getCollisionShapeData(body, link, physicsClientId=client))):
+                _, vertices_I = p.getMeshData(body, link, collisionShapeIndex=index, physicsClientId=client)
+                if not vertices_I:
+                    continue
+                lower, upper = np.min(vertices_I, axis=0), np.max(vertices_I, axis=0)
+                parts.append(Part(X_WI @ make_X(p=0.5 * (lower + upper)), half_extents_m=tuple(0.5 * (upper - lower))))
+        return parts
+
+    def finger_contact_bodies(self) -> set[int]:
+        """The pybullet bodies the finger links touch now."""
+        touched: set[int] = set()
+        for finger in FINGER_JOINTS:
+            touched |= {c[2] for c in p.getContactPoints(self.body, linkIndexA=finger, physicsClientId=self.client)}
+        return touched
