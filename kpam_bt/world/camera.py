@@ -128,8 +128,8 @@ class Observation:
 
     rgb: HxWx3 uint8. depth: HxW float32 metric z [m], 0.0 where invalid. K: 3x3 intrinsics.
     X_WC: the camera pose (OpenCV convention). segmentation: HxW int32 pybullet body ids (-1 for
-    nothing): ground truth, for data generation and judging only — the behaviour tree must never
-    read it. sim_time_s: simulated time of the capture.
+    nothing): ground truth, for data generation and judging only; None in what the robot interface
+    hands the tree (kpam_bt/world/sim_robot.py). sim_time_s: simulated time of the capture.
     """
 
     rgb: np.ndarray
@@ -137,7 +137,7 @@ class Observation:
     K: np.ndarray
     X_WC: np.ndarray
     camera: str
-    segmentation: np.ndarray
+    segmentation: np.ndarray | None
     sim_time_s: float = 0.0
 
 
