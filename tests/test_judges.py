@@ -2,6 +2,7 @@
 
 Each test builds floor, table, the task's fixture and the Panda (at home, away from the object),
 spawns a test-split mug or shoe at a pose, lets the judge settle it and checks the verdict.
+`execution_error`, a pure function, is checked on hand-made poses and keypoints.
 """
 
 from __future__ import annotations
@@ -15,7 +16,10 @@ from scipy.spatial.transform import Rotation
 
 from kpam_bt import registry
 from kpam_bt.eval.judges import (
+    EXECUTION_ERROR_GOAL_M,
+    JudgeConfig,
     JudgeInputError,
+    execution_error,
     judge_mug_on_rack,
     judge_mug_on_shelf,
     judge_shoe_on_rack,
@@ -78,6 +82,11 @@ def test_an_upright_mug_on_the_shelf_at_its_target_passes(mug, disconnect):
     assert verdict.success, verdict.reason
     assert verdict.reason is None
     assert verdict.metrics["bottom_center_error_m"] == pytest.approx(0.03, abs=0.005)
+    # The 3 cm are horizontal: the mug stands on the surface its target lies on.
+    horizontal_m, vertical_m = (verdict.metrics[f"bottom_center_error_{c}_m"] for c in ("horizontal", "vertical"))
+    assert horizontal_m == pytest.approx(0.03, abs=0.005)
+    assert abs(vertical_m) < 0.003
+    assert np.hypot(horizontal_m, vertical_m) == pytest.approx(verdict.metrics["bottom_center_error_m"])
     assert verdict.metrics["tilt_rad"] < np.deg2rad(2.0)
     assert verdict.metrics["touches_shelf"] == 1.0 and verdict.metrics["touches_table"] == 0.0
 
@@ -207,10 +216,11 @@ def on_shoe_rack(asset: ObjectAsset, R=np.eye(3), lift_m=0.001) -> np.ndarray:
     return make_X(R, FRAMES["shoe_rack/surface"][:3, 3] + [-length_m / 2, 0.0, lift_m])
 
 
-def shoe_targets(asset: ObjectAsset, X_WO: np.ndarray, shift_W=np.zeros(3)) -> dict[str, np.ndarray]:
+def shoe_targets(asset: ObjectAsset, X_WO: np.ndarray, toe_shift_W=(0.0, 0.0, 0.0), heel_shift_W=(0.0, 0.0, 0.0)):
+    """The judge's toe and heel targets: where those keypoints are at X_WO, each moved by its shift."""
     return {
-        f"{name}_target_W": transform_points(X_WO, asset.keypoints_O[name]) + shift_W
-        for name in ("toe_bottom", "heel_bottom")
+        f"{name}_target_W": transform_points(X_WO, asset.keypoints_O[name]) + np.asarray(shift_W, float)
+        for name, shift_W in (("toe_bottom", toe_shift_W), ("heel_bottom", heel_shift_W))
     }
 
 
@@ -219,13 +229,62 @@ def test_a_shoe_on_the_rack_passes_and_reports_toe_and_heel_errors(shoe, disconn
     client, bodies = world("shoe_rack", shoe, X_WO)
     disconnect(client)
 
-    verdict = judge_shoe_on_rack(client, bodies, shoe.keypoints_O, **shoe_targets(shoe, X_WO, [0.02, 0.0, 0.1]))
+    shift_W = [0.02, 0.0, 0.1]
+    verdict = judge_shoe_on_rack(client, bodies, shoe.keypoints_O, **shoe_targets(shoe, X_WO, shift_W, shift_W))
 
     assert verdict.success, verdict.reason
     # The targets are 2 cm ahead (and 10 cm up, which a horizontal error ignores).
     assert verdict.metrics["toe_error_horizontal_m"] == pytest.approx(0.02, abs=0.005)
     assert verdict.metrics["heel_error_horizontal_m"] == pytest.approx(0.02, abs=0.005)
     assert verdict.metrics["sole_tilt_rad"] < np.deg2rad(10.0)
+
+
+@pytest.mark.parametrize(
+    "shifted, metric, other_metric",
+    [
+        ("toe", "toe_error_horizontal_m", "heel_error_horizontal_m"),
+        ("heel", "heel_error_horizontal_m", "toe_error_horizontal_m"),
+    ],
+)
+def test_a_shoe_sole_down_on_the_rack_8_cm_from_one_target_fails_naming_that_keypoint(
+    shoe, disconnect, shifted, metric, other_metric
+):
+    X_WO = on_shoe_rack(shoe)
+    client, bodies = world("shoe_rack", shoe, X_WO)
+    disconnect(client)
+    targets = shoe_targets(shoe, X_WO, **{f"{shifted}_shift_W": [0.08, 0.0, 0.0]})  # 8 cm along the rack
+
+    verdict = judge_shoe_on_rack(client, bodies, shoe.keypoints_O, **targets)
+
+    assert not verdict.success
+    # Resting sole down on the rack: the placement is the only criterion that fails.
+    assert verdict.metrics["touches_shoe_rack"] == 1.0 and verdict.metrics["sole_tilt_rad"] < np.deg2rad(10.0)
+    assert verdict.reason.startswith(f"{shifted}_bottom 8.")
+    assert verdict.reason.endswith("cm from its target horizontally (> 5)")
+    assert ";" not in verdict.reason, verdict.reason
+    assert verdict.metrics[metric] == pytest.approx(0.08, abs=0.005)
+    assert verdict.metrics[other_metric] < 0.005
+
+
+def test_a_shoe_within_5_cm_of_both_targets_passes_and_the_tolerance_is_the_configs(shoe, disconnect):
+    X_WO = on_shoe_rack(shoe)
+    client, bodies = world("shoe_rack", shoe, X_WO)
+    disconnect(client)
+    # The toe target 4 cm to the side, the heel target 3 cm ahead: both inside 5 cm.
+    targets = shoe_targets(shoe, X_WO, toe_shift_W=[0.0, 0.04, 0.0], heel_shift_W=[-0.03, 0.0, 0.0])
+
+    verdict = judge_shoe_on_rack(client, bodies, shoe.keypoints_O, **targets)
+
+    assert verdict.success, verdict.reason
+    assert verdict.metrics["toe_error_horizontal_m"] == pytest.approx(0.04, abs=0.005)
+    assert verdict.metrics["heel_error_horizontal_m"] == pytest.approx(0.03, abs=0.005)
+    # The same placement against a 3.5 cm toe tolerance fails, naming the toe.
+    client, bodies = world("shoe_rack", shoe, X_WO)
+    disconnect(client)
+    strict = JudgeConfig(toe_horizontal_tolerance_m=0.035)
+    verdict = judge_shoe_on_rack(client, bodies, shoe.keypoints_O, **targets, config=strict)
+    assert not verdict.success
+    assert verdict.reason.startswith("toe_bottom 4.") and verdict.reason.endswith("(> 4)")
 
 
 def test_an_upside_down_shoe_on_the_rack_fails(shoe, disconnect):
@@ -256,3 +315,34 @@ def test_missing_bodies_or_keypoints_are_reported(mug, disconnect):
     disconnect(client)
     with pytest.raises(JudgeInputError, match="bodies lacks 'rack'.*keypoints_O lacks 'handle_center'"):
         judge_mug_on_rack(client, bodies, {}, peg_base_W=np.zeros(3), peg_tip_W=np.ones(3))
+
+
+def test_execution_error_is_the_distance_from_where_the_action_meant_each_keypoint_to_be():
+    T_action = make_X(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [0.5, 0.0, 0.2])
+    at_solve_W = {"toe_bottom": np.array([0.1, 0.0, 0.0]), "heel_bottom": np.array([-0.1, 0.0, 0.0]),
+                  "heel_top": np.array([-0.1, 0.0, 0.1])}
+    meant_W = {name: transform_points(T_action, p_W) for name, p_W in at_solve_W.items()}
+    assert meant_W["toe_bottom"] == pytest.approx([0.5, 0.1, 0.2])  # turned 90 deg about z, then moved
+    final_W = {
+        "toe_bottom": meant_W["toe_bottom"] + [0.0, 0.003, 0.004],  # 5 mm off
+        "heel_bottom": meant_W["heel_bottom"] + [0.012, 0.0, 0.0],  # 12 mm off
+        "toe_top": np.zeros(3),  # not at solve time: left out
+    }
+
+    errors = execution_error(T_action, at_solve_W, final_W)
+
+    assert errors == pytest.approx(
+        {"execution_error_toe_bottom_m": 0.005, "execution_error_heel_bottom_m": 0.012, "execution_error_max_m": 0.012}
+    )
+    assert errors["execution_error_toe_bottom_m"] < EXECUTION_ERROR_GOAL_M < errors["execution_error_max_m"]
+
+
+def test_execution_error_of_an_exactly_applied_action_is_zero_and_of_no_shared_keypoint_empty():
+    T_action = make_X(Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_matrix(), [0.1, 0.2, 0.3])
+    at_solve_W = {"top_center": np.array([0.4, 0.1, 0.1]), "bottom_center": np.array([0.4, 0.1, 0.0])}
+    final_W = {name: transform_points(T_action, p_W) for name, p_W in at_solve_W.items()}
+
+    assert execution_error(T_action, at_solve_W, final_W)["execution_error_max_m"] == pytest.approx(0.0, abs=1e-12)
+    assert execution_error(T_action, at_solve_W, {"handle_center": np.zeros(3)}) == {}
+    with pytest.raises(JudgeInputError, match=r"T_action has shape \(3, 3\)"):
+        execution_error(np.eye(3), at_solve_W, final_W)
