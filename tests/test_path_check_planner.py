@@ -10,29 +10,36 @@ from kpam_bt.motion.execution import ExecutionState, ExecutionStatus, Trajectory
 from kpam_bt.motion.path_check import PathChecker
 from kpam_bt.motion.planner import NoPathFound, PlannerConfig, plan_motion, rrt_connect, shortcut
 from kpam_bt.motion.trajectory import JointTrajectory, panda_speed_limits, trajectory_through_waypoints
+from kpam_bt.transforms import make_X, transform_points
 from kpam_bt.world.cell import Cell
+from kpam_bt.world.sim_robot import SimRobot
 
 Q_LOW = np.array([0.0523, -0.2563, 0.0174, -2.1855, 0.0063, 1.9268, 0.8546])  # tool 0.39 m above the table
 Q_LOW_SWUNG = Q_LOW + np.array([-1.6, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 LIMITS = panda_speed_limits()
+PILLAR_CENTER_W, PILLAR_HALF_EXTENTS_M = (0.32, -0.32, 0.25), (0.05, 0.05, 0.25)
 
 
 @pytest.fixture
 def cell():
     """The cell with a 50 cm pillar between Q_LOW and Q_LOW_SWUNG."""
     with Cell.build() as built:
-        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.05, 0.05, 0.25], physicsClientId=built.client)
-        built.bodies["pillar"] = p.createMultiBody(0.0, shape, basePosition=[0.32, -0.32, 0.25], physicsClientId=built.client)
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=PILLAR_HALF_EXTENTS_M, physicsClientId=built.client)
+        built.bodies["pillar"] = p.createMultiBody(0.0, shape, basePosition=PILLAR_CENTER_W, physicsClientId=built.client)
         built.robot.set_q(Q_LOW)
         yield built
 
 
 def _checker(cell: Cell) -> PathChecker:
-    return PathChecker(cell.robot, cell.bodies)
+    """The robot's checker, told of the pillar as perception would: a convex obstacle where it stands."""
+    checker = PathChecker(SimRobot(cell))
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    checker.set_obstacle("pillar", transform_points(make_X(p=PILLAR_CENTER_W), signs * PILLAR_HALF_EXTENTS_M))
+    return checker
 
 
 def _execute(cell: Cell, trajectory: JointTrajectory) -> ExecutionStatus:
-    execution = TrajectoryExecution(cell.robot, trajectory, body_names=cell.bodies)
+    execution = TrajectoryExecution(SimRobot(cell), trajectory)
     while execution.advance(24).state is ExecutionState.RUNNING:
         pass
     return execution.status
@@ -54,10 +61,10 @@ def test_rrt_connect_finds_a_checked_path_around_the_pillar_that_runs_clean(cell
         assert checker.check(short).collision_free
     # In the simulator the direct motion hits the pillar, the planned one does not.
     direct = _execute(cell, trajectory_through_waypoints([Q_LOW, Q_LOW_SWUNG], LIMITS, 0.6))
-    assert direct.state is ExecutionState.FAILED and {c.body for c in direct.contacts} == {"pillar"}
+    assert direct.state is ExecutionState.FAILED and direct.collision is not None, direct.reason
     cell.robot.set_q(Q_LOW)
     status = _execute(cell, trajectory_through_waypoints(short, LIMITS, 0.6))
-    assert status.state is ExecutionState.DONE, (status.reason, status.contacts)
+    assert status.state is ExecutionState.DONE, status.reason
 
 
 def test_plan_motion_goes_over_the_pillar(cell):
@@ -66,7 +73,7 @@ def test_plan_motion_goes_over_the_pillar(cell):
     assert plan.method == "lift-move-descend"
     np.testing.assert_allclose(plan.trajectory.q_end, Q_LOW_SWUNG, atol=1e-9)
     status = _execute(cell, plan.trajectory)
-    assert status.state is ExecutionState.DONE, (status.reason, status.contacts)
+    assert status.state is ExecutionState.DONE, status.reason
     np.testing.assert_allclose(cell.robot.q(), Q_LOW_SWUNG, atol=2e-3)
 
 

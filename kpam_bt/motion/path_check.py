@@ -1,39 +1,48 @@
-"""Collision checking of joint paths against the cell, before anything moves.
+"""Collision checking of joint paths against what the robot knows of the scene, before anything moves.
 
-The checker keeps a mirror of the cell in its own pybullet DIRECT client: the same Panda URDF and
-a static copy of every collision shape of the named cell bodies (read back from the live client
-with getCollisionShapeData / getMeshData, so boxes, cylinders and convex mesh pieces are exact
-copies). Checking moves only the mirror, so it never disturbs the running simulation (no state
-save and restore, no contact caches or motor targets touched, usable mid-tick and from any skill),
-and `sync()` copies the live poses of the mirrored bodies first, so the object being approached is
-where it really is.
+The checker keeps its own pybullet DIRECT client with the robot's model (the Panda URDF) and the
+obstacles the robot knows of, never the simulator's bodies:
+
+- the known static scene (`robot.scene`): the floor, the table and the named fixtures, built from
+  the layout by kpam_bt.world.fixtures (pure geometry of the layout's numbers);
+- obstacles perception gave it (`set_obstacle`): static convex hulls in the world frame, e.g. the
+  object where its segmented cloud was seen (kpam_bt.motion.obstacles.perceived_hull_W), or a
+  released object's proxy where the hand put it. They stay where they were set until set again
+  or removed: the checker never reads where anything really is.
+
+Checking moves only the checker's own bodies, so it never disturbs the running robot (usable
+mid-tick and from any skill); the one thing it asks the robot is its gripper width, when the caller
+gives none.
 
 For every configuration of a densely interpolated path (no joint moving more than max_step_rad
 between two checked configurations), getClosestPoints finds robot links closer than margin_m to an
 obstacle, and, with `check_self_collision`, pairs of robot links (three or more links apart in the
-chain) that penetrate. A held object (`AttachedBody`) is moved with the hand, so it must itself
-clear the obstacles and the arm; it is either a mirrored cell body or, when the caller gives its
-vertices, a convex proxy of what perception saw of it (built once per vertex set), which then
-stands in for the cell body of that name (the body's own mirrored shapes are ignored). The Panda's fixed base (panda_link0) stands on the table and is
-not checked. Allowances tolerate chosen link-body contacts from a point of the path on (the fingers
-on the object at the final grasp configuration).
+chain) that penetrate. A held object (`AttachedBody`) is the convex proxy of what perception saw of
+it, carried with the hand: it must itself clear the obstacles and the arm, and an obstacle of its
+name (where it was seen before the grasp) is ignored while it is held. The Panda's fixed base
+(panda_link0) stands on the table and is not checked. Allowances tolerate chosen link-obstacle
+contacts over a stretch of the path (the fingers on the object at the final grasp configuration).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pybullet as p
+from scipy.spatial import ConvexHull, QhullError
 
 from kpam_bt.errors import KpamBtError
-from kpam_bt.transforms import from_pos_quat, to_pos_quat
+from kpam_bt.robot_interface import RobotInterface
+from kpam_bt.transforms import to_pos_quat
+from kpam_bt.world.fixtures import create_fixture, create_floor, create_table
 from kpam_bt.world.robot import FINGER_JOINTS, HAND_LINK, Robot
 
 ATTACHED = "attached"  # the link name under which a held object's collisions are reported
 HOLDING_LINKS = (HAND_LINK, *FINGER_JOINTS)  # robot links a held object may touch
+PARKED_W = (0.0, 0.0, -10.0)  # where a held object's proxy waits, far below the floor, between checks
 
 
 class PathInCollision(KpamBtError):
@@ -44,10 +53,14 @@ class PathInCollision(KpamBtError):
         super().__init__(result.describe())
 
 
+class UnknownObstacle(KpamBtError):
+    """An obstacle name the checker does not hold; the message lists the ones it does."""
+
+
 @dataclass(frozen=True)
 class Allowance:
-    """Contacts of `body` with the given robot links (ATTACHED for the held object; None: all of them)
-    are tolerated where the fraction of the path's joint-space length covered is within
+    """Contacts of obstacle `body` with the given robot links (ATTACHED for the held object; None: all
+    of them) are tolerated where the fraction of the path's joint-space length covered is within
     [from_fraction, until_fraction] (from_fraction=1.0: only at the final configuration, e.g. the
     fingers on the object at the grasp; until_fraction=0.2: a lifted object leaving the table)."""
 
@@ -59,15 +72,13 @@ class Allowance:
 
 @dataclass(frozen=True, eq=False)
 class AttachedBody:
-    """A held cell body that moves with the hand: its frame O is at X_HO in the panda_hand frame H.
-
-    vertices_O: None to carry the body's own mirrored collision shapes; else (N, 3) points in O
-    whose convex hull is the held object's collision proxy.
-    """
+    """A held object that moves with the hand: its frame O is at X_HO in the panda_hand frame H, and
+    the convex hull of vertices_O ((N, 3) [m], in O) is its collision proxy, as perception saw it.
+    `body` names it: an obstacle of that name is ignored while it is held."""
 
     body: str
     X_HO: np.ndarray
-    vertices_O: np.ndarray | None = None
+    vertices_O: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -82,7 +93,7 @@ class Collision:
     waypoint: int  # index of the path row the colliding segment starts from
     path_fraction: float  # how far along the path (joint-space length), 0..1
     link: str  # robot link, or ATTACHED for the held object
-    body: str  # cell body name, or 'self:<link>' for self collision
+    body: str  # obstacle name, or 'self:<link>' for self collision
     distance_m: float  # signed: negative is penetration
 
 
@@ -103,44 +114,6 @@ class PathCheckResult:
         first = self.collisions[0]
         pairs = sorted({f"{c.link} - {c.body} ({1000 * c.distance_m:.1f} mm)" for c in self.collisions})
         return f"path collides at waypoint {first.waypoint} ({100 * first.path_fraction:.0f}% along): " + ", ".join(pairs)
-
-
-@dataclass(frozen=True)
-class _MirrorShape:
-    """One collision shape of a live body, copied into the mirror: X_IS is its pose in the live link's inertial frame I."""
-
-    name: str
-    live_body: int
-    live_link: int
-    X_IS: np.ndarray
-    mirror_body: int
-
-
-def _live_inertial_pose(client: int, body: int, link: int) -> tuple[tuple, tuple]:
-    """The live link's inertial frame as pybullet's (position, xyzw quaternion)."""
-    if link < 0:
-        return p.getBasePositionAndOrientation(body, physicsClientId=client)
-    state = p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=client)
-    return state[0], state[1]
-
-
-def _copy_shape(live: int, mirror: int, body: int, link: int, index: int, entry: tuple) -> tuple[int, np.ndarray]:
-    """Create one collision shape of a live body in the mirror client; (shape id, X_IS)."""
-    geometry, dims, X_IS = entry[2], entry[3], from_pos_quat(entry[5], entry[6])
-    if geometry == p.GEOM_BOX:
-        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.5 * d for d in dims], physicsClientId=mirror)
-    elif geometry == p.GEOM_SPHERE:
-        shape = p.createCollisionShape(p.GEOM_SPHERE, radius=dims[0], physicsClientId=mirror)
-    elif geometry in (p.GEOM_CYLINDER, p.GEOM_CAPSULE):
-        shape = p.createCollisionShape(geometry, height=dims[0], radius=dims[1], physicsClientId=mirror)
-    elif geometry == p.GEOM_MESH:
-        # getMeshData gives the piece's vertices already in the inertial frame I.
-        _, vertices = p.getMeshData(body, link, collisionShapeIndex=index, physicsClientId=live)
-        shape = p.createCollisionShape(p.GEOM_MESH, vertices=[list(v) for v in vertices], physicsClientId=mirror)
-        X_IS = np.eye(4)
-    else:
-        raise KpamBtError(f"path check: body {body} link {link} has a collision geometry type {geometry} it cannot copy")
-    return shape, X_IS
 
 
 def _link_name(robot: Robot, link: int) -> str:
@@ -168,31 +141,22 @@ def _self_collision_pairs(robot: Robot) -> list[tuple[int, int]]:
 
 
 class PathChecker:
-    """Checks joint paths of `robot` against the cell bodies named in `bodies` (a cell's `bodies`;
-    the robot itself is skipped). The bodies are copied when the checker is made: make a new one
-    after adding a body to the cell. Owns a pybullet DIRECT client; `close()` it (or use `with`)."""
+    """Checks joint paths of `robot` against its known scene and the obstacles set on the checker.
+    Owns a pybullet DIRECT client; `close()` it (or use `with`)."""
 
-    def __init__(self, robot: Robot, bodies: Mapping[str, int], config: PathCheckConfig = PathCheckConfig()):
-        self.live_robot = robot
-        self.live_client = robot.client
+    def __init__(self, robot: RobotInterface, config: PathCheckConfig = PathCheckConfig()):
+        self.robot = robot
         self.config = config
         client = p.connect(p.DIRECT)
         self._client = client
         self._robot = Robot.load(client)
-        self._shapes: list[_MirrorShape] = []
-        for name, body in bodies.items():
-            if body == robot.body:
-                continue
-            for link in range(-1, p.getNumJoints(body, physicsClientId=self.live_client)):
-                entries = p.getCollisionShapeData(body, link, physicsClientId=self.live_client)
-                for index, entry in enumerate(entries):
-                    shape, X_IS = _copy_shape(self.live_client, client, body, link, index, entry)
-                    mirror_body = p.createMultiBody(0.0, shape, physicsClientId=client)
-                    self._shapes.append(_MirrorShape(name, body, link, X_IS, mirror_body))
+        layout = robot.scene.layout
+        self._obstacles: dict[str, int] = {"floor": create_floor(client, layout), "table": create_table(client, layout)}
+        for name in robot.scene.fixtures:
+            self._obstacles[name] = create_fixture(client, name, layout)
         self._self_pairs = _self_collision_pairs(self._robot) if config.check_self_collision else []
-        self._proxies: dict[bytes, _MirrorShape] = {}
-        self._X_IS_pos_quat = [to_pos_quat(shape.X_IS) for shape in self._shapes]
-        self.sync()
+        self._convex_shapes: dict[bytes, int] = {}  # vertex bytes -> collision shape
+        self._proxies: dict[bytes, int] = {}  # vertex bytes -> the body carrying a held object's proxy
 
     def close(self) -> None:
         if self._client >= 0:
@@ -205,14 +169,23 @@ class PathChecker:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def sync(self) -> None:
-        """Copy the live poses of every mirrored body into the mirror (pybullet's own transform
-        maths: this runs before every check, for every convex piece)."""
-        for shape, (position_IS, quat_IS) in zip(self._shapes, self._X_IS_pos_quat):
-            position, quat = p.multiplyTransforms(
-                *_live_inertial_pose(self.live_client, shape.live_body, shape.live_link), position_IS, quat_IS
-            )
-            p.resetBasePositionAndOrientation(shape.mirror_body, position, quat, physicsClientId=self._client)
+    def obstacle_names(self) -> tuple[str, ...]:
+        """The known scene's obstacles ('floor', 'table', the fixtures), then those set, in order."""
+        return tuple(self._obstacles)
+
+    def set_obstacle(self, name: str, vertices_W: np.ndarray) -> None:
+        """A static obstacle: the convex hull of vertices_W ((N, 3) [m], world frame), replacing any
+        obstacle named `name` (the perceived object, or a released object's proxy where the hand put it)."""
+        body = p.createMultiBody(0.0, self._convex_shape(vertices_W), physicsClientId=self._client)
+        if name in self._obstacles:
+            p.removeBody(self._obstacles.pop(name), physicsClientId=self._client)
+        self._obstacles[name] = body
+
+    def remove_obstacle(self, name: str) -> None:
+        """Forget the obstacle `name`; an unknown name raises UnknownObstacle listing the known ones."""
+        if name not in self._obstacles:
+            raise UnknownObstacle(f"the path checker has no obstacle {name!r} (obstacles: {', '.join(self._obstacles)})")
+        p.removeBody(self._obstacles.pop(name), physicsClientId=self._client)
 
     def check(
         self,
@@ -224,17 +197,15 @@ class PathChecker:
     ) -> PathCheckResult:
         """Check the polyline through the rows of `path` (N, 7), densely interpolated.
 
-        finger_width_m: the gripper opening along the path (default: the live robot's now).
+        finger_width_m: the gripper opening along the path (default: the robot's now).
         max_step_rad: the interpolation step (default: the config's); np.inf checks the rows only
         (a quick screen of a dense path, e.g. a planned line's waypoints).
         """
         step_rad = self.config.max_step_rad if max_step_rad is None else max_step_rad
-        self.sync()
         q_path = np.atleast_2d(np.asarray(path, dtype=float))
-        width = self.live_robot.gripper_width() if finger_width_m is None else finger_width_m
-        self._robot.set_gripper_width(width)
-        attached_shapes = self._attached_shapes(attached)
-        obstacles = self._obstacles(attached)
+        self._robot.set_gripper_width(self.robot.gripper_width() if finger_width_m is None else finger_width_m)
+        proxy = self._proxy(attached)
+        obstacles = self._obstacles_except(attached)
         lengths = np.abs(np.diff(q_path, axis=0)).sum(axis=1)
         total = float(lengths.sum()) or 1.0
         done = 0.0
@@ -244,59 +215,13 @@ class PathChecker:
             first = 0 if waypoint == 0 else 1
             for k in range(first, n + 1):
                 fraction = (done + lengths[waypoint] * k / n) / total if len(q_path) > 1 else 1.0
-                self._pose(q_from + (q_to - q_from) * k / n, attached, attached_shapes)
+                self._pose(q_from + (q_to - q_from) * k / n, attached, proxy)
                 checked += 1
-                hits = self._collisions_now(waypoint, fraction, obstacles, attached_shapes, allowances)
+                hits = self._collisions_now(waypoint, fraction, obstacles, proxy, allowances)
                 if hits:
                     return PathCheckResult(tuple(hits), checked)
             done += lengths[waypoint] if len(q_path) > 1 else 0.0
         return PathCheckResult((), checked)
-
-    def highest_obstacle_point_m(self, attached: AttachedBody | None = None) -> float:
-        """The top of the highest mirrored obstacle (axis-aligned bounds), the held object excluded [m]."""
-        self.sync()
-        return max(p.getAABB(s.mirror_body, physicsClientId=self._client)[1][2] for s in self._obstacles(attached))
-
-    def lowest_held_point_m(self, q: np.ndarray, finger_width_m: float | None = None, attached: AttachedBody | None = None) -> float:
-        """The lowest point of the hand, the fingers and the held object at q (axis-aligned bounds) [m]."""
-        width = self.live_robot.gripper_width() if finger_width_m is None else finger_width_m
-        self._robot.set_gripper_width(width)
-        shapes = self._attached_shapes(attached)
-        self._pose(np.asarray(q, dtype=float), attached, shapes)
-        client, robot = self._client, self._robot.body
-        bounds = [p.getAABB(robot, link, physicsClientId=client) for link in HOLDING_LINKS]
-        bounds += [p.getAABB(s.mirror_body, physicsClientId=client) for s in shapes]
-        return min(b[0][2] for b in bounds)
-
-    def _attached_shapes(self, attached: AttachedBody | None) -> list[_MirrorShape]:
-        """What moves with the hand: the named body's mirrored shapes, or its proxy."""
-        if attached is None:
-            return []
-        if attached.vertices_O is None:
-            return [s for s in self._shapes if s.name == attached.body]
-        vertices_O = np.ascontiguousarray(attached.vertices_O, dtype=float)
-        key = vertices_O.tobytes()
-        if key not in self._proxies:
-            vertices = vertices_O.tolist()
-            shape = p.createCollisionShape(p.GEOM_MESH, vertices=vertices, physicsClientId=self._client)
-            body = p.createMultiBody(0.0, shape, basePosition=[0.0, 0.0, -10.0], physicsClientId=self._client)
-            self._proxies[key] = _MirrorShape(attached.body, -1, -1, np.eye(4), body)
-        return [self._proxies[key]]
-
-    def _obstacles(self, attached: AttachedBody | None) -> list[_MirrorShape]:
-        """Every mirrored shape except the held body's."""
-        return [s for s in self._shapes if attached is None or s.name != attached.body]
-
-    def _pose(self, q: np.ndarray, attached: AttachedBody | None, attached_shapes: list[_MirrorShape]) -> None:
-        """Put the mirror robot at q and the held object's shapes where the hand carries them."""
-        self._robot.set_q(q)
-        if attached is None:
-            return
-        X_WH = self._robot.X_WL(HAND_LINK)
-        for s in attached_shapes:
-            X_OS = s.X_IS if s.live_body < 0 else self._X_OI(s.live_body) @ s.X_IS  # a proxy's vertices are in O
-            X_WS = X_WH @ attached.X_HO @ X_OS
-            p.resetBasePositionAndOrientation(s.mirror_body, *to_pos_quat(X_WS), physicsClientId=self._client)
 
     def check_or_raise(self, path: np.ndarray, **kwargs: object) -> PathCheckResult:
         """`check`, raising PathInCollision for a colliding path."""
@@ -304,6 +229,57 @@ class PathChecker:
         if not result.collision_free:
             raise PathInCollision(result)
         return result
+
+    def highest_obstacle_point_m(self, attached: AttachedBody | None = None) -> float:
+        """The top of the highest obstacle (axis-aligned bounds), the held object's name excluded [m]."""
+        client = self._client
+        return max(p.getAABB(body, physicsClientId=client)[1][2] for body in self._obstacles_except(attached).values())
+
+    def lowest_held_point_m(self, q: np.ndarray, finger_width_m: float | None = None, attached: AttachedBody | None = None) -> float:
+        """The lowest point of the hand, the fingers and the held object at q (axis-aligned bounds) [m]."""
+        self._robot.set_gripper_width(self.robot.gripper_width() if finger_width_m is None else finger_width_m)
+        proxy = self._proxy(attached)
+        self._pose(np.asarray(q, dtype=float), attached, proxy)
+        client, robot = self._client, self._robot.body
+        bounds = [p.getAABB(robot, link, physicsClientId=client) for link in HOLDING_LINKS]
+        if proxy is not None:
+            bounds.append(p.getAABB(proxy, physicsClientId=client))
+        return min(b[0][2] for b in bounds)
+
+    def _convex_shape(self, vertices: np.ndarray) -> int:
+        """The convex collision shape of the points' hull, made once per vertex set."""
+        vertices = np.ascontiguousarray(vertices, dtype=float).reshape(-1, 3)
+        key = vertices.tobytes()
+        if key not in self._convex_shapes:
+            if len(vertices) < 4 or not np.all(np.isfinite(vertices)):
+                raise KpamBtError(f"a convex obstacle needs at least 4 finite vertices, got {len(vertices)} rows")
+            try:
+                hull = vertices[ConvexHull(vertices).vertices]  # pybullet's hull of every point costs every query
+            except QhullError:  # flat or tiny: pybullet still makes a convex shape of the points
+                hull = vertices
+            self._convex_shapes[key] = p.createCollisionShape(p.GEOM_MESH, vertices=hull.tolist(), physicsClientId=self._client)
+        return self._convex_shapes[key]
+
+    def _proxy(self, attached: AttachedBody | None) -> int | None:
+        """The body carrying the held object's proxy (its base frame is O), made once per vertex set."""
+        if attached is None:
+            return None
+        key = np.ascontiguousarray(attached.vertices_O, dtype=float).tobytes()
+        if key not in self._proxies:
+            shape = self._convex_shape(attached.vertices_O)
+            self._proxies[key] = p.createMultiBody(0.0, shape, basePosition=PARKED_W, physicsClientId=self._client)
+        return self._proxies[key]
+
+    def _obstacles_except(self, attached: AttachedBody | None) -> dict[str, int]:
+        """Every obstacle but the one the held object stands for."""
+        return {name: body for name, body in self._obstacles.items() if attached is None or name != attached.body}
+
+    def _pose(self, q: np.ndarray, attached: AttachedBody | None, proxy: int | None) -> None:
+        """Put the robot at q and the held object's proxy where the hand carries it."""
+        self._robot.set_q(q)
+        if attached is not None:
+            X_WO = self._robot.X_WL(HAND_LINK) @ attached.X_HO
+            p.resetBasePositionAndOrientation(proxy, *to_pos_quat(X_WO), physicsClientId=self._client)
 
     def _segments(self, q_path: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         if len(q_path) == 1:
@@ -314,12 +290,13 @@ class PathChecker:
         self,
         waypoint: int,
         fraction: float,
-        obstacles: list[_MirrorShape],
-        attached_shapes: list[_MirrorShape],
+        obstacles: dict[str, int],
+        proxy: int | None,
         allowances: Sequence[Allowance],
     ) -> list[Collision]:
         client, robot = self._client, self._robot
         names = robot.link_names
+        margin = self.config.margin_m
         hits = []
 
         def allowed(link: str, body: str) -> bool:
@@ -330,28 +307,23 @@ class PathChecker:
                 for a in allowances
             )
 
-        for s in obstacles:
-            for c in p.getClosestPoints(robot.body, s.mirror_body, self.config.margin_m, physicsClientId=client):
+        for name, body in obstacles.items():
+            for c in p.getClosestPoints(robot.body, body, margin, physicsClientId=client):
                 link = names[c[3]] if c[3] >= 0 else None
-                if link is not None and not allowed(link, s.name):
-                    hits.append(Collision(waypoint, fraction, link, s.name, c[8]))
-            for a in attached_shapes:
-                for c in p.getClosestPoints(a.mirror_body, s.mirror_body, self.config.margin_m, physicsClientId=client):
-                    if not allowed(ATTACHED, s.name):
-                        hits.append(Collision(waypoint, fraction, ATTACHED, s.name, c[8]))
-        for a in attached_shapes:
-            for c in p.getClosestPoints(a.mirror_body, robot.body, 0.0, physicsClientId=client):
+                if link is not None and not allowed(link, name):
+                    hits.append(Collision(waypoint, fraction, link, name, c[8]))
+            if proxy is not None:
+                for c in p.getClosestPoints(proxy, body, margin, physicsClientId=client):
+                    if not allowed(ATTACHED, name):
+                        hits.append(Collision(waypoint, fraction, ATTACHED, name, c[8]))
+        if proxy is not None:
+            for c in p.getClosestPoints(proxy, robot.body, 0.0, physicsClientId=client):
                 if c[4] not in HOLDING_LINKS:  # the hand and the fingers hold it; the arm must stay clear
                     hits.append(Collision(waypoint, fraction, ATTACHED, "self:" + _link_name(robot, c[4]), c[8]))
         for la, lb in self._self_pairs:
             for c in p.getClosestPoints(robot.body, robot.body, 0.0, linkIndexA=la, linkIndexB=lb, physicsClientId=client):
                 hits.append(Collision(waypoint, fraction, _link_name(robot, la), "self:" + _link_name(robot, lb), c[8]))
         return _dedupe(hits)
-
-    def _X_OI(self, body: int) -> np.ndarray:
-        """The live body's inertial frame I in its own frame O (pybullet's base frame offset)."""
-        local = p.getDynamicsInfo(body, -1, physicsClientId=self.live_client)
-        return from_pos_quat(local[3], local[4])
 
 
 def _dedupe(hits: list[Collision]) -> list[Collision]:

@@ -2,11 +2,12 @@
 
 `plan_motion` first tries the manipulation planner's usual shape: lift the tool straight up to a
 safe height (the hand and the held object clearance_m above the highest obstacle), move over in
-joint space, descend straight down to the goal (the descent is solved
-upwards from q_goal and reversed, so it ends exactly at q_goal). Every piece is checked against the
-cell; if one collides, a bounded RRT-Connect in joint space (Kuffner and LaValle, 2000) searches
-from q_start to q_goal, and its path is shortcut. A motion that is still in collision is never
-returned: NoPathFound carries the collision report of the direct attempt.
+joint space, descend straight down to the goal (the descent is solved upwards from q_goal and
+reversed, so it ends exactly at q_goal). Every piece is checked against what the path checker knows
+(the known scene and the obstacles perception set on it); if one collides, a bounded RRT-Connect
+in joint space (Kuffner and LaValle, 2000) searches from q_start to q_goal, and its path is
+shortcut. A motion that is still in collision is never returned: NoPathFound carries the collision
+report of the direct attempt.
 """
 
 from __future__ import annotations
@@ -90,7 +91,8 @@ def plan_motion(
     plan = _lift_move_descend(q_start, q_goal, checking, limits, config)
     if plan is not None:
         return plan
-    path = rrt_connect(q_start, q_goal, checking.free, checker.live_robot.q_lower, checker.live_robot.q_upper, rng, config)
+    limits_rad = panda_model().arm_limits
+    path = rrt_connect(q_start, q_goal, checking.free, limits_rad.lower, limits_rad.upper, rng, config)
     if path is None:
         raise NoPathFound(
             f"no collision-free motion within {config.rrt_max_iterations} RRT-Connect iterations; direct: {direct_result.describe()}",
