@@ -66,15 +66,17 @@ def test_a_bad_start_pose_is_one_user_error_before_anything_is_built_or_written(
     assert not list(tmp_path.iterdir())
 
 
+def scripted_trial(spec):
+    """Stands in for run_trial (module level: a worker process imports it): what the campaign hands a trial comes back."""
+    return {
+        "object": Path(spec.object_dir).name, "start_pose": spec.object_pose, "success": True, "failure_reason": None,
+        "recoveries": [], "perception": {"stage": spec.perception, "first": None, "reperceived": None},
+        "timings": {"total_s": 1.0, "sim_time_s": 2.0},
+    }
+
+
 def test_a_campaign_from_another_start_pose_is_written_beside_the_tasks_own(tmp_path, monkeypatch):
     from kpam_bt.eval import campaign
-
-    def scripted_trial(spec):  # stands in for run_trial: what the campaign hands a trial comes back in its result
-        return {
-            "object": Path(spec.object_dir).name, "start_pose": spec.object_pose, "success": True, "failure_reason": None,
-            "recoveries": [], "perception": {"stage": spec.perception, "first": None, "reperceived": None},
-            "timings": {"total_s": 1.0, "sim_time_s": 2.0},
-        }
 
     monkeypatch.setattr(campaign, "_run", scripted_trial)
     for pose in (None, "lying"):

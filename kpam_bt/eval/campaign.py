@@ -3,58 +3,142 @@
     summary = run_campaign("mug_on_rack", trials=20, trees=["mug_on_rack", "mug_on_rack_pose"],
                            perception=["learned", "oracle"], workers=2)
     summary = run_campaign("mug_on_shelf", trials=20, object_pose="lying")   # the task's mugs, started on their side
+    summary = run_campaign("mug_on_rack", trials=20, resume=True)           # continue an interrupted campaign
 
 Trial i of a campaign uses seed i and object i: the category's test-split instance i (generated
 once into ``<out>/objects``), or the i-th asset directory of ``objects_dir`` (cycled). Every
-(tree, stage) sees the same objects and seeds, so they are compared side by side. Each trial's
-run JSON is appended to ``<out>/<stage>/<tree>/trials.jsonl`` as it ends (those files are opened,
-and truncated, only once every input is validated and the stage's networks load);
-``<out>/summary.json`` is written atomically at the end.
+(tree, stage) sees the same objects and seeds, so they are compared side by side.
 
-`object_pose` overrides the task's start pose for every trial (kpam_bt.eval.trial.with_start_pose).
-The summary records the pose used (``start_pose``); a pose other than the task's own adds
-``@<pose>`` to the run folders and the summary (``<out>/<stage>/<tree>@lying/trials.jsonl``,
-``<out>/summary@lying.json``), so campaigns of one task from different starts share an out
-folder (and its generated objects) without overwriting each other. Workers are separate processes (py_trees'
-blackboard is global to a process).
+Files, in ``<out>``; a start pose other than the task's own (`object_pose`) adds ``@<pose>`` to
+every name below except ``objects/``, so campaigns of one task from different starts share a
+folder (and its generated objects) without touching each other's files:
+
+    config.json                           what ran (`CONFIG_FIELDS`); written when the campaign starts
+    summary.json                          `summarise` per (stage, tree), rewritten atomically after every trial
+    <stage>/<tree>/trials.jsonl           one run JSON per line, appended (flushed, fsynced) as each trial ends
+    <stage>/<tree>/recordings/seed_<n>.rrd   rerun recordings (`record`)
+    objects/                              the generated test instances
+
+Nothing is created, opened for writing or truncated before every input is validated (task, trees
+and `tree_options`, stages and their networks, start pose, objects, workers, limits, the out
+folder). A folder that already holds this campaign's files is never overwritten: without
+`resume` that is a UserInputError; with it, the campaign continues once its config.json matches
+(a difference is named), skipping the trials its trials.jsonl files hold (a trial is known by
+tree, stage, start pose and seed). A last line cut short by a kill is dropped, and that trial runs
+again.
+
+Every trial runs in a worker process (py_trees' blackboard is global to a process; a process can
+be killed). A trial that raises (a bug: a task failure is a result, not an exception), whose
+worker dies, or that runs past `trial_timeout_s` of wall clock (its worker is killed and
+replaced) is a result with ``success`` false, ``failure_reason`` ``{"code": "CRASH" |
+"TRIAL_TIMEOUT", "message", "skill": "runner"}`` and a ``traceback`` (for a timeout, the stack
+the trial was stuck in), and the campaign goes on. Ctrl-C kills the workers and raises
+`CampaignInterrupted` once the files hold every finished trial.
+
+`record`: ``failures`` (the default) runs each failed trial again with a recording, right after
+it fails (the same seed gives the same run; a recording only observes); ``all`` records every
+trial as it runs; ``none``. A trial the runner stopped (CRASH, TRIAL_TIMEOUT) is not recorded.
+A resumed campaign records the trials that should have a recording and have none.
 """
 
 from __future__ import annotations
 
+import faulthandler
 import json
+import math
 import os
+import shutil
+import signal
 import statistics
-from collections import Counter
-from collections.abc import Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+import sys
+import tempfile
+import time
+import traceback
+from collections import Counter, deque
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field, replace
 from multiprocessing import get_context
+from multiprocessing.connection import wait as wait_for_ready
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from kpam_bt import registry
-from kpam_bt.errors import UserInputError
-from kpam_bt.task import load_task
-from kpam_bt.world.objects.asset import ObjectAsset, load_asset
+from kpam_bt.errors import UserInputError, choices
+
+if TYPE_CHECKING:
+    from kpam_bt.world.objects.asset import ObjectAsset
+
+RECORD_MODES = ("failures", "all", "none")
+DEFAULT_RECORD = "failures"
+DEFAULT_TRIAL_TIMEOUT_S = 300.0
+CRASH, TRIAL_TIMEOUT = "CRASH", "TRIAL_TIMEOUT"
+RUNNER = "runner"
+"""The ``failure_reason.skill`` of a trial the campaign's runner stopped (CRASH, TRIAL_TIMEOUT)."""
+CONFIG_FORMAT_VERSION = 1
+CONFIG_FIELDS = (
+    "format_version", "kpam_bt_version", "task", "start_pose", "trees", "perception", "seeds", "objects",
+    "objects_dir", "tree_options", "trial_timeout_s",
+)
+"""config.json: every field must match for a campaign to be resumed."""
+WORKERS_PER_CORE_LIMIT = 4
+KILL_GRACE_S = 1.0  # a worker dumps its stack at the trial's limit and is killed this much later
+WORKER_START_LIMIT_S = 120.0  # a worker that has not begun its trial by then is killed
+RESULT_FIELDS = ("seed", "tree", "object", "start_pose", "success", "failure_reason", "recoveries", "perception", "timings")
 
 
 @dataclass(frozen=True)
 class TrialSpec:
+    """One trial as a worker runs it (`_run`); `rerun_path` is the recording to write, if any."""
+
     task: str
     tree: str
     perception: str
     seed: int
     object_dir: str
+    object_name: str
     object_pose: str
+    tree_options: Mapping[str, Any] = field(default_factory=dict)
+    rerun_path: str | None = None
 
 
-def campaign_objects(task_name: str, trials: int, out_dir: Path, objects_dir: str | Path | None) -> list[ObjectAsset]:
-    """The object of each trial: generated test instances, or the asset directories given (cycled)."""
-    task = load_task(task_name)
-    if objects_dir is None:
-        category = registry.load("category", task.category)
-        generated = out_dir / "objects"
-        return [load_asset(_generated(category, index, generated)) for index in range(trials)]
+class CampaignInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a campaign: its files hold the `finished` of `total` trials; ``resume=True`` runs the rest."""
+
+    def __init__(self, finished: int, total: int):
+        super().__init__(f"{finished} of {total} trials finished")
+        self.finished, self.total = finished, total
+
+
+def _run(spec: TrialSpec) -> dict[str, Any]:
+    from kpam_bt.eval.trial import run_trial
+
+    return run_trial(
+        spec.task, spec.seed, tree=spec.tree, object_dir=spec.object_dir, perception=spec.perception,
+        object_pose=spec.object_pose, tree_options=spec.tree_options, rerun_path=spec.rerun_path,
+    ).as_dict()
+
+
+# ---- inputs -------------------------------------------------------------------------------------------------------
+
+
+def check_workers(workers: int) -> str | None:
+    """A UserInputError for fewer than 1 or more than 4 x this machine's cores; a warning for more than its cores."""
+    cores = os.cpu_count() or 1
+    if workers < 1:
+        raise UserInputError(f"--workers {workers}: must be at least 1")
+    if workers > WORKERS_PER_CORE_LIMIT * cores:
+        raise UserInputError(
+            f"--workers {workers}: more than {WORKERS_PER_CORE_LIMIT} x this machine's {cores} cores (use at most {cores})"
+        )
+    if workers > cores:
+        return f"--workers {workers}: more than this machine's {cores} cores; the trials share them and finish no sooner"
+    return None
+
+
+def given_objects(task: Any, trials: int, objects_dir: str | Path) -> list[ObjectAsset]:
+    """The object of each trial from the asset directories in `objects_dir`, cycled (read only)."""
+    from kpam_bt.world.objects.asset import load_asset
+
     folder = Path(objects_dir)
     directories = sorted(d for d in folder.iterdir() if d.is_dir() and not d.name.startswith(".")) if folder.is_dir() else []
     if not directories:
@@ -66,30 +150,516 @@ def campaign_objects(task_name: str, trials: int, out_dir: Path, objects_dir: st
     return [assets[i % len(assets)] for i in range(trials)]
 
 
-def _generated(category: Any, index: int, out_dir: Path) -> Path:
+def generated_objects(category_name: str, trials: int, folder: Path) -> list[ObjectAsset]:
+    """The category's test instances 0 .. trials - 1, generated into `folder` unless already there."""
+    from kpam_bt import registry
+    from kpam_bt.world.objects.asset import load_asset
     from kpam_bt.world.objects.instance import instance_name
 
-    existing = out_dir / instance_name(category.name, "test", index)
-    return existing if (existing / "object.yaml").is_file() else category.generate("test", index, out_dir)
+    category = registry.load("category", category_name)
+    assets = []
+    for index in range(trials):
+        existing = folder / instance_name(category.name, "test", index)
+        directory = existing if (existing / "object.yaml").is_file() else category.generate("test", index, folder)
+        assets.append(load_asset(directory))
+    return assets
 
 
-def _run(spec: TrialSpec) -> dict[str, Any]:
-    from kpam_bt.eval.trial import run_trial
+@dataclass(frozen=True)
+class _Run:
+    """One (stage, tree) of a campaign and its folder."""
 
-    return run_trial(
-        spec.task, spec.seed, tree=spec.tree, object_dir=spec.object_dir, perception=spec.perception,
-        object_pose=spec.object_pose,
-    ).as_dict()
+    stage: str
+    tree: str
+    folder: Path
+
+    @property
+    def log(self) -> Path:
+        return self.folder / "trials.jsonl"
+
+    def recording(self, seed: int) -> Path:
+        return self.folder / "recordings" / f"seed_{seed}.rrd"
 
 
-def _results(specs: Sequence[TrialSpec], workers: int) -> Iterator[tuple[TrialSpec, dict[str, Any]]]:
-    if workers == 1:
-        for spec in specs:
-            yield spec, _run(spec)
+@dataclass(frozen=True)
+class _Plan:
+    """Everything a campaign needs, validated; nothing written yet."""
+
+    task_arg: str
+    task: Any
+    runs: tuple[_Run, ...]
+    stages: tuple[Any, ...]
+    seeds: tuple[int, ...]
+    out: Path
+    suffix: str
+    config: dict[str, Any]
+    given: list[ObjectAsset] | None
+    finished: dict[_Run, dict[int, dict[str, Any]]]
+    cut_short: dict[Path, int]  # a log whose last line a kill cut short -> the length to keep
+    tree_options: dict[str, Any]
+    record: str
+    trial_timeout_s: float
+
+    @property
+    def config_path(self) -> Path:
+        return self.out / f"config{self.suffix}.json"
+
+    @property
+    def summary_path(self) -> Path:
+        return self.out / f"summary{self.suffix}.json"
+
+
+def _collect(problems: list[str], check: Callable[[], Any]) -> Any:
+    try:
+        return check()
+    except UserInputError as error:
+        problems.extend(error.problems)
+        return None
+
+
+def _plan(
+    task_name: str, trials: int, trees: Sequence[str] | None, perception: Sequence[str] | None, workers: int,
+    objects_dir: str | Path | None, out_dir: str | Path, object_pose: str | None, resume: bool,
+    trial_timeout_s: float, record: str, tree_options: Mapping[str, Any] | None,
+) -> _Plan:
+    """Validate every input (every problem found, at once) and read what a resumed campaign finished; write nothing."""
+    from kpam_bt import __version__, registry
+    from kpam_bt.eval.trial import with_start_pose
+    from kpam_bt.skills.perception_stage import DEFAULT_STAGE, load_networks, perception_stage
+    from kpam_bt.task import load_task
+
+    problems: list[str] = []
+    if trials < 1:
+        problems.append(f"--trials {trials}: must be at least 1")
+    _collect(problems, lambda: check_workers(workers))
+    if not (math.isfinite(trial_timeout_s) and trial_timeout_s > 0):
+        problems.append(f"--trial-timeout-s {trial_timeout_s}: must be a positive number of seconds")
+    if record not in RECORD_MODES:
+        problems.append(f"--record: '{record}' is not a recording mode {choices(RECORD_MODES)}")
+    names = dict.fromkeys(perception or [DEFAULT_STAGE])
+    stages = tuple(s for s in (_collect(problems, lambda n=n: perception_stage(n)) for n in names) if s is not None)
+    own = _collect(problems, lambda: load_task(task_name))
+    if own is None:
+        raise UserInputError(problems)
+    task = _collect(problems, lambda: with_start_pose(own, object_pose)) or own
+    options = dict(tree_options or {})
+    trees = list(dict.fromkeys(trees or [task.tree]))
+    for tree in trees:  # built offline: an unknown tree, one for another category or a bad option is a user error now
+        try:
+            _collect(problems, lambda tree=tree: registry.load("tree", tree)(task, **options))
+        except TypeError as error:
+            problems.append(f"tree options {options}: not options of tree '{tree}' ({error})")
+    if problems:
+        raise UserInputError(problems)
+    if any(stage.uses_networks for stage in stages):
+        load_networks(task.category)  # a missing or corrupt checkpoint too (ModelError)
+    given = None if objects_dir is None else given_objects(task, trials, objects_dir)
+    start_pose = task.scene.object_pose
+    suffix = "" if start_pose == own.scene.object_pose else f"@{start_pose}"
+    out = Path(out_dir)
+    runs = tuple(_Run(stage.name, tree, out / stage.name / f"{tree}{suffix}") for stage in stages for tree in trees)
+    seeds = tuple(range(trials))
+    if given is None:
+        from kpam_bt.world.objects.instance import instance_name
+
+        names = [instance_name(task.category, "test", seed) for seed in seeds]
+    else:
+        names = [asset.name for asset in given]
+    config = _plain({
+        "format_version": CONFIG_FORMAT_VERSION,
+        "kpam_bt_version": __version__,
+        "task": task.name,
+        "start_pose": start_pose,
+        "trees": trees,
+        "perception": [stage.name for stage in stages],
+        "seeds": list(seeds),
+        "objects": names,
+        "objects_dir": None if objects_dir is None else str(Path(objects_dir).resolve()),
+        "tree_options": options,
+        "trial_timeout_s": float(trial_timeout_s),
+    })
+    plan = _Plan(
+        task_name, task, runs, stages, seeds, out, suffix, config, given, {run: {} for run in runs}, {}, options, record,
+        float(trial_timeout_s),
+    )
+    _check_out_folder(plan, resume)
+    return plan
+
+
+def _plain(value: Any) -> Any:
+    """`value` as its JSON round trip (tuples as lists), so it compares equal to what config.json holds."""
+    return json.loads(json.dumps(value))
+
+
+def _check_out_folder(plan: _Plan, resume: bool) -> None:
+    """The out folder can be written and holds no results of this campaign, or (resume) this campaign's own."""
+    out = plan.out
+    existing_parent = next((p for p in (out, *out.parents) if p.exists()), Path("."))
+    if not existing_parent.is_dir():
+        raise UserInputError(f"--out {out}: {existing_parent} is a file, not a folder")
+    if not os.access(existing_parent, os.W_OK | os.X_OK):
+        raise UserInputError(f"--out {out}: {existing_parent} cannot be written (permissions)")
+    held = [p for p in (plan.config_path, plan.summary_path, *(run.log for run in plan.runs)) if p.exists()]
+    if not held:
         return
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the workers
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        yield from zip(specs, pool.map(_run, specs))
+    if not resume:
+        raise UserInputError(
+            f"--out {out}: already holds results ({held[0]}); add --resume to continue that campaign, or choose another --out"
+        )
+    if not plan.config_path.is_file():
+        raise UserInputError(
+            f"--resume: {out} holds results ({held[0]}) but no {plan.config_path.name} to check them against "
+            f"(an older kpam-bt wrote them); choose another --out"
+        )
+    try:
+        found = json.loads(plan.config_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as error:
+        found = error
+    if not isinstance(found, dict):
+        raise UserInputError(f"--resume: {plan.config_path}: not a campaign config ({found}); choose another --out")
+    wanted = plan.config
+    differs = [
+        f"{key} {_shown(found.get(key))} (asked: {_shown(wanted.get(key))})"
+        for key in CONFIG_FIELDS
+        if found.get(key) != wanted.get(key)
+    ]
+    if differs:
+        raise UserInputError(
+            f"--resume: {plan.config_path} is another campaign: {'; '.join(differs)} (resume it with its own options, "
+            f"or choose another --out)"
+        )
+    problems: list[str] = []
+    for run in plan.runs:
+        if run.log.is_file():
+            finished, keep = _finished(run, plan, problems)
+            plan.finished[run].update(finished)
+            if keep is not None:
+                plan.cut_short[run.log] = keep
+    if problems:
+        raise UserInputError(problems)
+
+
+def _shown(value: Any) -> str:
+    """A config value as a message shows it; a long run of seeds as ``0..49``."""
+    seeds = isinstance(value, list) and len(value) > 3 and all(type(v) is int for v in value)
+    if seeds and value == list(range(value[0], value[0] + len(value))):
+        return f"{value[0]}..{value[-1]}"
+    return json.dumps(value)
+
+
+def _finished(run: _Run, plan: _Plan, problems: list[str]) -> tuple[dict[int, dict[str, Any]], int | None]:
+    """The results in `run`'s log by seed, and the length to cut it to when its last line is unfinished (else None).
+
+    The last line is unfinished when it has no newline or is not JSON (a kill during the write); any other
+    line that is not one of this run's results is a problem."""
+    data = run.log.read_bytes()
+    *lines, tail = data.split(b"\n")
+    keep = len(data) - len(tail)
+    results: dict[int, dict[str, Any]] = {}
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            result = json.loads(line)
+        except ValueError as error:
+            if number == len(lines) and not tail:
+                keep -= len(line) + 1
+                continue
+            problems.append(f"--resume: {run.log} line {number}: not JSON ({error}); remove the line or choose another --out")
+            continue
+        where = f"--resume: {run.log} line {number}"
+        if not _of_run(result, run, plan):
+            problems.append(f"{where}: not a result of one of this run's trials; remove the line or choose another --out")
+        elif result["seed"] in results:
+            problems.append(f"{where}: a second result of seed {result['seed']}; remove one or choose another --out")
+        else:
+            results[result["seed"]] = result
+    return results, (keep if keep < len(data) else None)
+
+
+def _of_run(result: Any, run: _Run, plan: _Plan) -> bool:
+    """Whether `result` is a run JSON of one of `run`'s trials (tree, stage, start pose, one of the seeds)."""
+    if not (isinstance(result, dict) and all(key in result for key in RESULT_FIELDS) and isinstance(result["perception"], dict)):
+        return False
+    ran = (result["tree"], result["perception"].get("stage"), result["start_pose"])
+    return ran == (run.tree, run.stage, plan.config["start_pose"]) and result["seed"] in plan.seeds
+
+
+# ---- files --------------------------------------------------------------------------------------------------------
+
+
+def write_json_atomically(path: Path, value: Any) -> None:
+    """`value` as JSON in `path`, through a hidden temporary file beside it (fsynced, then renamed into place)."""
+    staging = path.with_name(f".{path.name}.tmp")
+    with staging.open("w", encoding="utf-8") as file:
+        file.write(json.dumps(value, indent=2))
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(staging, path)
+
+
+class _TrialLog:
+    """A run's trials.jsonl, opened for appending: one line per result, on disk before `append` returns."""
+
+    def __init__(self, path: Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.file = path.open("a", encoding="utf-8")
+
+    def append(self, result: dict[str, Any]) -> None:
+        self.file.write(json.dumps(result) + "\n")
+        self.file.flush()
+        os.fsync(self.file.fileno())
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def _remove_partial_recordings(run: _Run) -> None:
+    for partial in (run.folder / "recordings").glob(".*.partial"):
+        partial.unlink(missing_ok=True)
+
+
+@contextmanager
+def _uninterruptible() -> Iterator[None]:
+    """Ctrl-C waits until the block is done (then raises KeyboardInterrupt), so a result is in every file or none."""
+    interrupted: list[bool] = []
+    try:
+        previous = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
+    except ValueError:  # not the main thread: no Ctrl-C arrives here
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+    if interrupted:
+        raise KeyboardInterrupt
+
+
+# ---- worker processes ---------------------------------------------------------------------------------------------
+
+
+def _worker(connection: Any, run: Callable[[TrialSpec], dict[str, Any]], timeout_s: float, dump_path: str) -> None:
+    """A worker process: run each TrialSpec received until None, answering ("started", None) as a trial begins, then
+    ("result", run JSON), ("crash", traceback) or ("interrupted", None). The stack of a trial still running at
+    `timeout_s` (or one that kills the process) is dumped to `dump_path` for the parent to read."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it kills the workers
+    with open(dump_path, "w", encoding="utf-8") as dump:
+        faulthandler.enable(dump)
+        try:
+            _serve(connection, run, timeout_s, dump)
+        except (EOFError, OSError):  # the parent is gone
+            pass
+        finally:
+            faulthandler.disable()
+
+
+def _serve(connection: Any, run: Callable[[TrialSpec], dict[str, Any]], timeout_s: float, dump: Any) -> None:
+    for spec in iter(connection.recv, None):
+        dump.seek(0)
+        dump.truncate()
+        connection.send(("started", None))
+        faulthandler.dump_traceback_later(timeout_s, file=dump)
+        try:
+            answer = ("result", run(spec))
+        except KeyboardInterrupt:
+            answer = ("interrupted", None)
+        except Exception:
+            answer = ("crash", traceback.format_exc())
+        faulthandler.cancel_dump_traceback_later()
+        connection.send(answer)
+        if answer[0] == "interrupted":
+            return
+
+
+@dataclass
+class _Worker:
+    process: Any
+    connection: Any
+    dump: Path
+    job: Any = None
+    sent_s: float = 0.0
+    started_s: float | None = None
+
+    def deadline(self, timeout_s: float) -> float:
+        if self.started_s is None:
+            return self.sent_s + WORKER_START_LIMIT_S
+        return self.started_s + timeout_s + KILL_GRACE_S
+
+    def elapsed_s(self) -> float:
+        return time.monotonic() - (self.sent_s if self.started_s is None else self.started_s)
+
+    def dumped(self) -> str:
+        try:
+            return self.dump.read_text(encoding="utf-8", errors="replace").strip()
+        except OSError:
+            return ""
+
+    def kill(self) -> None:
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join(timeout=5.0)
+        self.connection.close()
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    """How a trial ended in its worker: ``result`` (`value` is the run JSON), ``crash`` (`value` is the traceback),
+    ``died`` (`value` is the worker's exit code; `traceback` what it dumped), ``timeout`` (`traceback` the stack it
+    was in) or ``unstarted`` (its worker had not begun it after WORKER_START_LIMIT_S)."""
+
+    kind: str
+    value: Any
+    elapsed_s: float
+    traceback: str = ""
+
+
+def _start_ignoring_ctrl_c(process: Any) -> None:
+    """Start `process` with SIGINT ignored from its first instruction (it inherits that), so Ctrl-C during its
+    imports prints no traceback."""
+    try:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread
+        process.start()
+        return
+    try:
+        process.start()
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+
+
+class _TrialPool:
+    """Up to `size` spawned worker processes, one trial each at a time. A trial past `timeout_s` has its worker
+    killed; a worker that is killed or dies is replaced by a fresh one for the next trial."""
+
+    def __init__(self, size: int, run: Callable[[TrialSpec], dict[str, Any]], timeout_s: float):
+        self.size, self.run, self.timeout_s = size, run, timeout_s
+        self.context = get_context("spawn")
+        self.workers: list[_Worker] = []
+        self.scratch = Path(tempfile.mkdtemp(prefix="kpam_bt_campaign_"))
+        self.spawned = 0
+
+    def __enter__(self) -> _TrialPool:
+        return self
+
+    def __exit__(self, exc_type: type | None, *rest: object) -> None:
+        for worker in self.workers:
+            if exc_type is None and worker.job is None and worker.process.is_alive():
+                try:
+                    worker.connection.send(None)
+                    worker.process.join(timeout=5.0)
+                except OSError:
+                    pass
+            worker.kill()
+        self.workers.clear()
+        shutil.rmtree(self.scratch, ignore_errors=True)
+
+    @property
+    def running(self) -> int:
+        return sum(worker.job is not None for worker in self.workers)
+
+    def has_room(self) -> bool:
+        return self.running < self.size
+
+    def start(self, job: Any, spec: TrialSpec) -> None:
+        for dead in [w for w in self.workers if w.job is None and not w.process.is_alive()]:
+            dead.kill()
+            self.workers.remove(dead)
+        worker = next((w for w in self.workers if w.job is None), None) or self._spawn()
+        worker.connection.send(spec)
+        worker.job, worker.sent_s, worker.started_s = job, time.monotonic(), None
+
+    def _spawn(self) -> _Worker:
+        parent_end, child_end = self.context.Pipe()
+        self.spawned += 1
+        dump = self.scratch / f"worker_{self.spawned}.txt"
+        process = self.context.Process(target=_worker, args=(child_end, self.run, self.timeout_s, str(dump)))
+        _start_ignoring_ctrl_c(process)
+        child_end.close()
+        worker = _Worker(process, parent_end, dump)
+        self.workers.append(worker)
+        return worker
+
+    def _end(self, worker: _Worker, outcome: _Outcome, kill: bool) -> tuple[Any, _Outcome]:
+        job, worker.job = worker.job, None
+        if kill:
+            worker.kill()
+            self.workers.remove(worker)
+        return job, outcome
+
+    def next_outcome(self) -> tuple[Any, _Outcome]:
+        """Wait for a running trial to end: (its job, its outcome). KeyboardInterrupt when a worker was interrupted."""
+        while True:
+            running = [w for w in self.workers if w.job is not None]
+            deadline = min(w.deadline(self.timeout_s) for w in running)
+            ready = wait_for_ready(
+                [w.connection for w in running] + [w.process.sentinel for w in running],
+                timeout=max(0.0, deadline - time.monotonic()),
+            )
+            for worker in running:
+                if worker.connection in ready:
+                    try:
+                        kind, value = worker.connection.recv()
+                    except (EOFError, OSError):
+                        kind, value = "died", None
+                    if kind == "started":
+                        worker.started_s = time.monotonic()
+                        continue
+                    if kind == "interrupted":
+                        raise KeyboardInterrupt
+                    if kind != "died":
+                        return self._end(worker, _Outcome(kind, value, worker.elapsed_s()), kill=False)
+                elif worker.process.sentinel not in ready:
+                    continue
+                worker.process.join(timeout=5.0)
+                outcome = _Outcome("died", worker.process.exitcode, worker.elapsed_s(), worker.dumped())
+                return self._end(worker, outcome, kill=True)
+            for worker in running:
+                if time.monotonic() >= worker.deadline(self.timeout_s):
+                    outcome = _Outcome("timeout" if worker.started_s is not None else "unstarted", None, worker.elapsed_s())
+                    worker.kill()
+                    return self._end(worker, replace(outcome, traceback=worker.dumped()), kill=True)
+
+
+def runner_failure(task_name: str, spec: TrialSpec, outcome: _Outcome, timeout_s: float) -> dict[str, Any]:
+    """The run JSON of a trial the runner stopped: CRASH (it raised, or its worker died) or TRIAL_TIMEOUT."""
+    if outcome.kind == "timeout":
+        code, message = TRIAL_TIMEOUT, f"the trial ran past its wall-clock limit of {timeout_s:g} s; its worker was killed"
+        stack = outcome.traceback
+    elif outcome.kind == "crash":
+        lines = outcome.value.strip().splitlines()
+        code, message, stack = CRASH, lines[-1] if lines else "the trial raised", outcome.value
+    elif outcome.kind == "unstarted":
+        code, message = CRASH, f"the worker process had not begun the trial after {WORKER_START_LIMIT_S:g} s; it was killed"
+        stack = outcome.traceback
+    else:
+        exit_code = outcome.value
+        killed = isinstance(exit_code, int) and exit_code < 0
+        how = f"was killed by {signal.Signals(-exit_code).name}" if killed else f"ended with exit code {exit_code}"
+        code, message = CRASH, f"the worker process running the trial {how}"
+        stack = outcome.traceback
+    return {
+        "task": task_name,
+        "seed": spec.seed,
+        "tree": spec.tree,
+        "object": spec.object_name,
+        "start_pose": spec.object_pose,
+        "success": False,
+        "failure_reason": {"code": code, "message": message, "skill": RUNNER},
+        "metrics": {},
+        "timings": {"total_s": outcome.elapsed_s, "sim_time_s": None},
+        "recoveries": [],
+        "ticks": 0,
+        "perception": {"stage": spec.perception, "first": None, "reperceived": None},
+        "traceback": stack or f"(no Python stack: {message})",
+    }
+
+
+def stopped_by_runner(result: Mapping[str, Any]) -> bool:
+    return bool(result["failure_reason"]) and result["failure_reason"].get("skill") == RUNNER
+
+
+# ---- summaries ----------------------------------------------------------------------------------------------------
 
 
 def median_keypoint_errors(results: Sequence[dict[str, Any]]) -> dict[str, dict[str, float] | None]:
@@ -112,9 +682,15 @@ def median_keypoint_errors(results: Sequence[dict[str, Any]]) -> dict[str, dict[
     return medians
 
 
+def _median(values: Iterator[float | None]) -> float | None:
+    known = [value for value in values if value is not None]
+    return statistics.median(known) if known else None
+
+
 def summarise(results: Sequence[dict[str, Any]], tags: dict[str, tuple[str, ...]]) -> dict[str, Any]:
-    """Success counts (overall and per object tag), failure codes, recoveries fired, median keypoint errors at
-    perception time (`median_keypoint_errors`) and median trial time."""
+    """Success counts (overall and per object tag), failure codes (the runner's CRASH and TRIAL_TIMEOUT among
+    them), recoveries fired, median keypoint errors at perception time (`median_keypoint_errors`) and median trial
+    time (a trial the runner stopped has no simulated time)."""
     by_tag: dict[str, list[bool]] = {}
     for result in results:
         for tag in tags.get(result["object"], ()):
@@ -129,9 +705,34 @@ def summarise(results: Sequence[dict[str, Any]], tags: dict[str, tuple[str, ...]
         "recoveries": dict(Counter(record["name"] for r in results for record in r["recoveries"])),
         "trials_with_recovery": sum(bool(r["recoveries"]) for r in results),
         "median_keypoint_error_mm": median_keypoint_errors(results),
-        "median_trial_s": statistics.median(r["timings"]["total_s"] for r in results) if results else None,
-        "median_sim_time_s": statistics.median(r["timings"]["sim_time_s"] for r in results) if results else None,
+        "median_trial_s": _median(r["timings"]["total_s"] for r in results),
+        "median_sim_time_s": _median(r["timings"].get("sim_time_s") for r in results),
     }
+
+
+def _summary(plan: _Plan, results: dict[_Run, dict[int, dict[str, Any]]], tags: dict[str, tuple[str, ...]]) -> dict[str, Any]:
+    """summary.json: per stage and tree, `summarise` over the finished trials in seed order, and their recordings
+    (paths relative to the out folder)."""
+    trees: dict[str, dict[str, Any]] = {stage.name: {} for stage in plan.stages}
+    for run in plan.runs:
+        finished = [results[run][seed] for seed in sorted(results[run])]
+        recordings = [run.recording(seed) for seed in sorted(results[run]) if run.recording(seed).is_file()]
+        trees[run.stage][run.tree] = {
+            **summarise(finished, tags),
+            "recordings": [str(path.relative_to(plan.out)) for path in recordings],
+        }
+    return {
+        "task": plan.task.name,
+        "start_pose": plan.config["start_pose"],
+        "trials": len(plan.seeds),
+        "complete": all(len(results[run]) == len(plan.seeds) for run in plan.runs),
+        "perception": {
+            stage.name: {"reads_ground_truth": stage.reads_ground_truth, "trees": trees[stage.name]} for stage in plan.stages
+        },
+    }
+
+
+# ---- the campaign -------------------------------------------------------------------------------------------------
 
 
 def run_campaign(
@@ -143,68 +744,99 @@ def run_campaign(
     workers: int = 1,
     objects_dir: str | Path | None = None,
     out_dir: str | Path = "runs/eval",
-    on_result=None,
+    on_result: Callable[[dict[str, Any]], Any] | None = None,
     object_pose: str | None = None,
+    resume: bool = False,
+    trial_timeout_s: float = DEFAULT_TRIAL_TIMEOUT_S,
+    record: str = DEFAULT_RECORD,
+    tree_options: Mapping[str, Any] | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Run `trials` trials per (tree, perception stage; default ``learned``), from `object_pose` (default: the
-    task's own); returns ``{"task", "start_pose", "trials", "perception": {stage: {"reads_ground_truth",
-    "trees": {tree: summary}}}}`` (also written to summary.json, or summary@<pose>.json; see the module)."""
-    from kpam_bt.eval.trial import with_start_pose
-    from kpam_bt.skills.perception_stage import DEFAULT_STAGE, load_networks, perception_stage
+    task's own), in `workers` processes; returns summary.json: ``{"task", "start_pose", "trials", "complete",
+    "perception": {stage: {"reads_ground_truth", "trees": {tree: summary}}}}`` (files and rules: see the module).
 
-    if trials < 1:
-        raise UserInputError(f"--trials {trials}: must be at least 1")
-    if workers < 1:
-        raise UserInputError(f"--workers {workers}: must be at least 1")
-    own = load_task(task_name)
-    task = with_start_pose(own, object_pose)
-    start_pose = task.scene.object_pose
-    suffix = "" if start_pose == own.scene.object_pose else f"@{start_pose}"
-    trees = list(dict.fromkeys(trees or [task.tree]))
-    stages = [perception_stage(name) for name in dict.fromkeys(perception or [DEFAULT_STAGE])]
-    for tree in trees:
-        registry.load("tree", tree)  # an unknown tree is a user error before anything runs
-    if any(stage.uses_networks for stage in stages):
-        load_networks(task.category)  # a missing or corrupt checkpoint too (ModelError)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    assets = campaign_objects(task_name, trials, out, objects_dir)
-    runs = [(stage.name, tree) for stage in stages for tree in trees]
-    specs = [
-        TrialSpec(task_name, tree, stage, seed, str(assets[seed].directory), start_pose)
-        for stage, tree in runs
-        for seed in range(trials)
-    ]
-    logs = {}
-    for stage, tree in runs:
-        folder = out / stage / f"{tree}{suffix}"
-        folder.mkdir(parents=True, exist_ok=True)
-        logs[stage, tree] = (folder / "trials.jsonl").open("w")
-    results: dict[tuple[str, str], list[dict[str, Any]]] = {run: [] for run in runs}
-    try:
-        for spec, result in _results(specs, workers):
-            results[spec.perception, spec.tree].append(result)
-            logs[spec.perception, spec.tree].write(json.dumps(result) + "\n")
-            logs[spec.perception, spec.tree].flush()
-            if on_result is not None:
-                on_result(result)
-    finally:
-        for log in logs.values():
-            log.close()
+    `on_result` gets each new trial's run JSON; `progress` shows a progress bar on stderr. Raises UserInputError
+    before writing anything, and CampaignInterrupted on Ctrl-C (the finished trials kept)."""
+    plan = _plan(
+        task_name, trials, trees, perception, workers, objects_dir, out_dir, object_pose, resume, trial_timeout_s,
+        record, tree_options,
+    )
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the workers
+    plan.out.mkdir(parents=True, exist_ok=True)
+    assets = plan.given if plan.given is not None else generated_objects(plan.task.category, trials, plan.out / "objects")
+    write_json_atomically(plan.config_path, plan.config)  # the folder holds this campaign from here on
+    for log, keep in plan.cut_short.items():
+        os.truncate(log, keep)
     tags = {asset.name: tuple(asset.tags) for asset in assets}
-    summary = {
-        "task": task.name,
-        "start_pose": start_pose,
-        "trials": trials,
-        "perception": {
-            stage.name: {
-                "reads_ground_truth": stage.reads_ground_truth,
-                "trees": {tree: summarise(results[stage.name, tree], tags) for tree in trees},
-            }
-            for stage in stages
-        },
-    }
-    staging = out / f".summary{suffix}.json.tmp"
-    staging.write_text(json.dumps(summary, indent=2))
-    staging.replace(out / f"summary{suffix}.json")
-    return summary
+    results = {run: dict(finished) for run, finished in plan.finished.items()}
+    write_json_atomically(plan.summary_path, _summary(plan, results, tags))
+    return _execute(plan, assets, results, tags, workers, on_result, progress)
+
+
+def _wants_recording(plan: _Plan, result: Mapping[str, Any]) -> bool:
+    if stopped_by_runner(result):
+        return False
+    return plan.record == "all" or (plan.record == "failures" and not result["success"])
+
+
+def _execute(
+    plan: _Plan, assets: list[ObjectAsset], results: dict[_Run, dict[int, dict[str, Any]]], tags: dict[str, tuple[str, ...]],
+    workers: int, on_result: Callable[[dict[str, Any]], Any] | None, progress: bool,
+) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    def spec(run: _Run, seed: int, recorded: bool) -> TrialSpec:
+        asset = assets[seed]
+        return TrialSpec(
+            plan.task_arg, run.tree, run.stage, seed, str(asset.directory), asset.name, plan.config["start_pose"],
+            plan.tree_options, str(run.recording(seed).resolve()) if recorded else None,
+        )
+
+    # A job is (run, seed, records_only); a recording-only job re-runs a finished trial to record it.
+    jobs: deque[tuple[_Run, int, bool]] = deque(
+        (run, seed, True)
+        for run in plan.runs
+        for seed, result in sorted(results[run].items())
+        if _wants_recording(plan, result) and not run.recording(seed).is_file()
+    )
+    jobs.extend((run, seed, False) for run in plan.runs for seed in plan.seeds if seed not in results[run])
+    total = len(plan.runs) * len(plan.seeds)
+    finished = sum(len(done) for done in results.values())
+    with ExitStack() as stack:
+        for run in plan.runs:
+            _remove_partial_recordings(run)
+            stack.callback(_remove_partial_recordings, run)
+        logs = {run: _TrialLog(run.log) for run in plan.runs}
+        for log in logs.values():
+            stack.callback(log.close)
+        stack.callback(lambda: write_json_atomically(plan.summary_path, _summary(plan, results, tags)))
+        bar = stack.enter_context(
+            tqdm(total=total, initial=finished, unit="trial", file=sys.stderr, disable=not progress, dynamic_ncols=True)
+        )
+        try:
+            pool = stack.enter_context(_TrialPool(max(1, min(workers, len(jobs))), _run, plan.trial_timeout_s))
+            while jobs or pool.running:
+                while jobs and pool.has_room():
+                    run, seed, records_only = jobs.popleft()
+                    pool.start((run, seed, records_only), spec(run, seed, records_only or plan.record == "all"))
+                (run, seed, records_only), outcome = pool.next_outcome()
+                if records_only:
+                    continue  # the recording is in its place, or (the run stopped) not
+                result = outcome.value if outcome.kind == "result" else runner_failure(
+                    plan.task.name, spec(run, seed, False), outcome, plan.trial_timeout_s
+                )
+                with _uninterruptible():
+                    logs[run].append(result)
+                    results[run][seed] = result
+                    write_json_atomically(plan.summary_path, _summary(plan, results, tags))
+                finished += 1
+                if plan.record == "failures" and _wants_recording(plan, result):
+                    jobs.appendleft((run, seed, True))
+                bar.update(1)
+                bar.set_postfix_str(f"{sum(r['success'] for done in results.values() for r in done.values())} succeeded")
+                if on_result is not None:
+                    on_result(result)
+        except KeyboardInterrupt:
+            raise CampaignInterrupted(finished, total) from None
+    return _summary(plan, results, tags)
