@@ -102,12 +102,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     objects = commands.add_parser("objects", help="object categories and instances")
     objects_commands = objects.add_subparsers(dest="objects_command", required=True, parser_class=_Parser)
-    generate = objects_commands.add_parser("generate", help="write generated instances as asset directories")
+    generate = objects_commands.add_parser(
+        "generate", help="write generated instances as asset directories",
+        description="Write generated instances as asset directories. An instance folder already in --out is left "
+                    "as it is when its files are exactly what would be generated; when they differ (edited), the "
+                    "command refuses (exit 2, nothing written) unless --force.",
+    )
     generate.add_argument("category")
     generate.add_argument("--split", choices=["train", "test"], required=True)
     generate.add_argument("--count", type=int, required=True)
     generate.add_argument("--out", dest="out_dir", required=True)
     generate.add_argument("--start", type=int, default=0, help="index of the first instance")
+    generate.add_argument("--force", action="store_true", help="replace instance folders in --out that differ from the generated ones")
     generate.set_defaults(run=_handler("kpam_bt.world.objects.generate_cmd:main"))
 
     data = commands.add_parser("data", help="labelled RGB-D training data for the perception networks")

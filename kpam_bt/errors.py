@@ -14,10 +14,13 @@ class UserInputError(KpamBtError):
 
     `problems` holds every problem found, each already phrased as
     ``<where>: <what is wrong> (<valid choices>)``, so a validator can report all of them at once.
+    A problem is kept to one line: a character that would break it (a newline in a field name a
+    user wrote, say) is written as its escape, ``\\n``.
     """
 
     def __init__(self, problems: str | Sequence[str]):
-        self.problems: tuple[str, ...] = (problems,) if isinstance(problems, str) else tuple(problems)
+        given = (problems,) if isinstance(problems, str) else tuple(problems)
+        self.problems: tuple[str, ...] = tuple(_one_line(problem) for problem in given)
         super().__init__("\n".join(self.problems))
 
 
@@ -36,3 +39,10 @@ class RegistryError(UserInputError):
 def choices(names: Iterable[str]) -> str:
     """The valid choices, as a user reads them in an error message: ``(a, b, c)``."""
     return "(" + ", ".join(sorted(names)) + ")"
+
+
+def _one_line(problem: str) -> str:
+    """`problem` with every unprintable character (newlines, line separators, controls) escaped."""
+    if problem.isprintable():
+        return problem
+    return "".join(character if character.isprintable() else repr(character)[1:-1] for character in problem)

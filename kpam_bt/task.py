@@ -10,7 +10,9 @@ scene:
 kpam: {keypoints: [...], costs: [...], constraints: [...], approach: {...}}
 ```
 A bare kPAM spec file (``category`` plus the kpam mapping's fields at the top level) is also
-accepted by `load_kpam_spec`, for `kpam-bt solve`. Every problem in a file is reported at once.
+accepted by `load_kpam_spec`, for `kpam-bt solve`. Every problem in a file is reported at once,
+including the names checked against what is installed (``category``, ``tree``) and a fixture
+listed twice. How terms name their frames is in `kpam_bt.kpam.spec`.
 """
 
 from __future__ import annotations
@@ -20,10 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from kpam_bt import registry
 from kpam_bt.errors import RegistryError, SpecError, choices
+from kpam_bt.inputs import read_yaml, shown
 from kpam_bt.kpam.spec import KpamSpec, parse_spec
 from kpam_bt.world.layout import FIXTURE_NAMES, fixture_frames
 
@@ -65,18 +66,30 @@ def task_path(name_or_path: str | Path) -> Path:
 
 
 def _read_yaml(path: Path) -> Mapping[str, Any]:
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as error:
-        raise SpecError(f"{path.name}: not valid YAML ({error})".replace("\n", " ")) from error
+    data = read_yaml(path, SpecError, path.name)
     if not isinstance(data, Mapping):
-        raise SpecError(f"{path.name}: the file must hold a mapping, not {type(data).__name__}")
+        raise SpecError(f"{path.name}: the file must hold a mapping, not {type(data).__name__} (fields "
+                        f"{', '.join(_TASK_FIELDS)})")
     return data
+
+
+def _check_tree(name: Any, source: str, problems: list[str]) -> None:
+    """Record a problem unless `name` is an installed tree (its module is not imported)."""
+    if not isinstance(name, str):
+        problems.append(f"{source}: tree: missing or not a name")
+        return
+    try:
+        installed = registry.registrations("tree")
+    except RegistryError as error:
+        problems.append(f"{source}: tree: {error}")
+        return
+    if name not in installed:
+        problems.append(f"{source}: tree: unknown tree {shown(name)} {choices(installed) if installed else '(none installed)'}")
 
 
 def _category_keypoints(category: Any, source: str, problems: list[str]) -> tuple[str, ...] | None:
     if not isinstance(category, str):
-        problems.append(f"{source}: category: missing or not a name")
+        problems.append(f"{source}: category: missing or not a name {choices(registry.registrations('category'))}")
         return None
     try:
         return tuple(registry.load("category", category).keypoint_names)
@@ -112,14 +125,17 @@ def _scene(data: Any, source: str, problems: list[str]) -> SceneSpec | None:
             problems.append(f"{source}: scene.{key}: unknown field {choices(_SCENE_FIELDS)}")
     fixtures = data.get("fixtures", [])
     if not isinstance(fixtures, list):
-        problems.append(f"{source}: scene.fixtures: {fixtures!r} is not a list {choices(FIXTURE_NAMES)}")
+        problems.append(f"{source}: scene.fixtures: {shown(fixtures)} is not a list {choices(FIXTURE_NAMES)}")
         fixtures = []
     for index, name in enumerate(fixtures):
-        if name not in FIXTURE_NAMES:
-            problems.append(f"{source}: scene.fixtures[{index}]: {name!r} is not a fixture {choices(FIXTURE_NAMES)}")
+        if not isinstance(name, str) or name not in FIXTURE_NAMES:
+            problems.append(f"{source}: scene.fixtures[{index}]: {shown(name)} is not a fixture {choices(FIXTURE_NAMES)}")
+        elif name in fixtures[:index]:
+            problems.append(f"{source}: scene.fixtures[{index}]: {name!r} is listed twice (a cell has one of each "
+                            f"fixture {choices(FIXTURE_NAMES)})")
     pose = data.get("object_pose", "upright")
-    if pose not in OBJECT_POSES:
-        problems.append(f"{source}: scene.object_pose: {pose!r} is not an object pose {choices(OBJECT_POSES)}")
+    if not isinstance(pose, str) or pose not in OBJECT_POSES:
+        problems.append(f"{source}: scene.object_pose: {shown(pose)} is not an object pose {choices(OBJECT_POSES)}")
     return SceneSpec(tuple(fixtures), pose) if len(problems) == before else None
 
 
@@ -135,9 +151,9 @@ def load_task(name_or_path: str | Path, frame_names: Collection[str] | None = No
     for key in data:
         if key not in _TASK_FIELDS:
             problems.append(f"{source}: {key}: unknown field {choices(_TASK_FIELDS)}")
-    for key in ("name", "tree"):
-        if not isinstance(data.get(key), str):
-            problems.append(f"{source}: {key}: missing or not a name")
+    if not isinstance(data.get("name"), str):
+        problems.append(f"{source}: name: missing or not a name")
+    _check_tree(data.get("tree"), source, problems)
     scene = _scene(data.get("scene"), source, problems)
     kpam = data.get("kpam")
     spec = None

@@ -5,7 +5,8 @@ and the object's start pose (default: the task's own ``scene.object_pose``).
 
 Prints what ran and how it ended; with --json the last line is the run JSON (docs/architecture.md). A task
 failure exits 0 (it is a result); bad input exits 2 (kpam_bt.cli turns the UserInputError into
-one line per problem).
+one line per problem). The flags are checked before any work: --seed from 0 to 2^32 - 1, and a
+--rerun path that can be written (not a folder, in a folder that exists or can be made).
 """
 
 from __future__ import annotations
@@ -13,10 +14,22 @@ from __future__ import annotations
 import argparse
 import json
 
+from kpam_bt.errors import UserInputError
 from kpam_bt.eval.trial import run_trial
+from kpam_bt.inputs import output_file_problem, seed_problem
+
+
+def check_flags(args: argparse.Namespace) -> None:
+    """Raise UserInputError for a bad --seed or an unwritable --rerun path, before any work starts."""
+    problems = [seed_problem(args.seed)]
+    if args.rerun_path is not None:
+        problems.append(output_file_problem(args.rerun_path, "--rerun"))
+    if any(problems):
+        raise UserInputError([problem for problem in problems if problem])
 
 
 def main(args: argparse.Namespace) -> int:
+    check_flags(args)
     result = run_trial(
         args.task, args.seed, tree=args.tree, object_dir=args.object_dir, rerun_path=args.rerun_path,
         perception=args.perception, object_pose=args.start_pose,

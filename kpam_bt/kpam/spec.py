@@ -17,18 +17,31 @@ Constraints:
   axis_parallel    |<t, R a>| >= 1 - tolerance
   axis_orthogonal  |<t, R a>| <= tolerance
 A plane is {n . x = b} with ``normal`` n (normalised on load) and ``offset_m`` b, in its frame.
+
+Frames. A term's ``frame`` (and the approach's) defaults to ``world``, with one rule that keeps a
+forgotten ``frame`` from going unnoticed: in a spec where some term or the approach names a
+fixture frame, every term that places a point or a plane (``point_to_point``, ``point_to_plane``,
+``half_space``) must name its frame, ``frame: world`` included; leaving it out is an error.
+Directions (the axis terms, ``relative_position``, the approach) may still leave it out: a
+direction in ``world`` is one relative to gravity, which does not move with a fixture.
+
+Every number is a YAML number (not a boolean, not a string), finite and small enough to be a
+float; every name is a string.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Collection, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import MISSING, dataclass, fields
 from typing import Any, ClassVar
 
 from kpam_bt.errors import choices
+from kpam_bt.inputs import number_problem, shown
 
 Vec3 = tuple[float, float, float]
+MAX_LENGTH_M = 10.0  # no length or coordinate in a spec is larger: the cell is 2 m across
+MAX_WEIGHT = 1e6  # a cost weight beyond this swamps every other term (and overflows squared)
 
 
 @dataclass(frozen=True)
@@ -152,6 +165,8 @@ COST_KINDS: dict[str, type[Term]] = {t.kind: t for t in (PointToPoint, PointToPl
 CONSTRAINT_KINDS: dict[str, type[Term]] = {
     t.kind: t for t in (PointToPoint, HalfSpace, RelativePosition, AxisAlignment, AxisParallel, AxisOrthogonal)
 }
+# Terms that place a point or a plane, whose frame must be named in a spec that names a fixture frame.
+_PLACING_KINDS = (PointToPoint, PointToPlane, HalfSpace)
 _COST_ONLY_FIELDS = {"weight"}
 _CONSTRAINT_ONLY_FIELDS = {"tolerance_m", "tolerance"}
 
@@ -184,54 +199,80 @@ class _Checker:
         self.frame_names = tuple(frame_names)
         self.prefix = path_prefix
         self.spec_keypoints: tuple[str, ...] = ()
+        self.fixture_frames_named: set[str] = set()  # frames other than world that a record names
+        self.frameless_placing: list[str] = []  # paths of point and plane terms that leave `frame` out
 
-    def path(self, *parts: str) -> str:
-        return self.prefix + ".".join(parts) if self.prefix else ".".join(parts)
+    def path(self, *parts: object) -> str:
+        joined = ".".join(str(part) for part in parts)
+        return self.prefix + joined if self.prefix else joined
 
     # -- scalar and vector fields ---------------------------------------------------------------
 
     def number(self, path: str, value: Any, minimum: float | None = None, strict: bool = False,
                maximum: float | None = None) -> float | None:
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            self.problems.add(path, f"{value!r} is not a finite number")
+        problem = number_problem(value)
+        if problem:
+            self.problems.add(path, problem)
             return None
         if minimum is not None and (value <= minimum if strict else value < minimum):
-            self.problems.add(path, f"{value!r} must be {'>' if strict else '>='} {minimum}")
+            self.problems.add(path, f"{shown(value)} must be {'>' if strict else '>='} {minimum}")
             return None
         if maximum is not None and value >= maximum:
-            self.problems.add(path, f"{value!r} must be < {maximum}")
+            self.problems.add(path, f"{shown(value)} must be < {maximum}")
             return None
         return float(value)
 
-    def vector(self, path: str, value: Any, unit: bool = False) -> Vec3 | None:
-        if not isinstance(value, list | tuple) or len(value) != 3:
-            self.problems.add(path, f"{value!r} is not a list of 3 numbers [x, y, z]")
+    def length(self, path: str, value: Any, minimum: float | None = None) -> float | None:
+        """A length or coordinate [m]: a number no larger than MAX_LENGTH_M."""
+        number = self.number(path, value, minimum=minimum)
+        if number is not None and abs(number) > MAX_LENGTH_M:
+            self.problems.add(path, f"{shown(value)} is more than {MAX_LENGTH_M:g} m: lengths are in metres "
+                                    f"(the cell is 2 m across)")
             return None
-        numbers = [self.number(f"{path}[{i}]", v) for i, v in enumerate(value)]
+        return number
+
+    def vector(self, path: str, value: Any, unit: bool = False) -> Vec3 | None:
+        """A point [m] in the term's frame, or with `unit` a direction (any non-zero length, normalised)."""
+        if not isinstance(value, list | tuple) or len(value) != 3:
+            self.problems.add(path, f"{shown(value)} is not a list of 3 numbers [x, y, z]")
+            return None
+        parse = self.number if unit else self.length
+        numbers = [parse(f"{path}[{i}]", v) for i, v in enumerate(value)]
         if any(n is None for n in numbers):
             return None
         if unit:
-            norm = math.sqrt(sum(n * n for n in numbers))
-            if norm < 1e-9:
-                self.problems.add(path, f"{value!r} is a zero vector; a direction must have non-zero length")
+            largest = max(abs(n) for n in numbers)
+            if largest < 1e-9:
+                self.problems.add(path, f"{shown(value)} is a zero vector; a direction must have non-zero length")
                 return None
-            numbers = [n / norm for n in numbers]
+            scaled = [n / largest for n in numbers]  # first, so that 1e200 squared does not overflow
+            norm = math.sqrt(sum(n * n for n in scaled))
+            numbers = [n / norm for n in scaled]
         return (numbers[0], numbers[1], numbers[2])
 
-    def frame(self, path: str, value: Any) -> str | None:
-        if value not in self.frame_names:
-            self.problems.add(path, f"{value!r} is not a frame of the cell {choices(self.frame_names)}")
+    def weight(self, path: str, value: Any) -> float | None:
+        number = self.number(path, value, minimum=0.0, strict=True)
+        if number is not None and number > MAX_WEIGHT:
+            self.problems.add(path, f"{shown(value)} is more than {MAX_WEIGHT:g}, which swamps every other term")
             return None
+        return number
+
+    def frame(self, path: str, value: Any) -> str | None:
+        if not isinstance(value, str) or value not in self.frame_names:
+            self.problems.add(path, f"{shown(value)} is not a frame of the cell {choices(self.frame_names)}")
+            return None
+        if value != "world":
+            self.fixture_frames_named.add(value)
         return value
 
     def keypoint(self, path: str, value: Any) -> str | None:
-        if value not in self.category_keypoints:
+        if not isinstance(value, str) or value not in self.category_keypoints:
             self.problems.add(
-                path, f"{value!r} is not a keypoint of {self.category} {choices(self.category_keypoints)}"
+                path, f"{shown(value)} is not a keypoint of {self.category} {choices(self.category_keypoints)}"
             )
             return None
         if self.spec_keypoints and value not in self.spec_keypoints:
-            self.problems.add(path, f"{value!r} is not listed in keypoints {choices(self.spec_keypoints)}")
+            self.problems.add(path, f"{shown(value)} is not listed in keypoints {choices(self.spec_keypoints)}")
             return None
         return value
 
@@ -241,20 +282,20 @@ class _Checker:
         if isinstance(value, str):
             value = [value]
         if not isinstance(value, list | tuple) or not value:
-            self.problems.add(path, f"{value!r} is not a non-empty list of keypoint names or 'all'")
+            self.problems.add(path, f"{shown(value)} is not a non-empty list of keypoint names or 'all'")
             return None
         names = [self.keypoint(f"{path}[{i}]", v) for i, v in enumerate(value)]
         return None if any(n is None for n in names) else tuple(names)
 
     def axis(self, path: str, value: Any) -> tuple[str, str] | None:
         if not isinstance(value, list | tuple) or len(value) != 2:
-            self.problems.add(path, f"{value!r} is not a pair of keypoints [from, to]")
+            self.problems.add(path, f"{shown(value)} is not a pair of keypoints [from, to]")
             return None
         start, end = self.keypoint(f"{path}[0]", value[0]), self.keypoint(f"{path}[1]", value[1])
         if start is None or end is None:
             return None
         if start == end:
-            self.problems.add(path, f"{value!r} uses one keypoint twice; an axis needs two different keypoints")
+            self.problems.add(path, f"{shown(value)} uses one keypoint twice; an axis needs two different keypoints")
             return None
         return (start, end)
 
@@ -268,11 +309,11 @@ class _Checker:
             "normal": lambda p, v: self.vector(p, v, unit=True),
             "target_axis": lambda p, v: self.vector(p, v, unit=True),
             "direction": lambda p, v: self.vector(p, v, unit=True),
-            "offset_m": self.number,
+            "offset_m": self.length,
             "frame": self.frame,
-            "weight": lambda p, v: self.number(p, v, minimum=0.0, strict=True),
-            "tolerance_m": lambda p, v: self.number(p, v, minimum=0.0),
-            "distance_m": lambda p, v: self.number(p, v, minimum=0.0),
+            "weight": self.weight,
+            "tolerance_m": lambda p, v: self.length(p, v, minimum=0.0),
+            "distance_m": lambda p, v: self.length(p, v, minimum=0.0),
         }
         if name == "tolerance":
             # dot >= 1 - tol has no interior when tol = 0; orthogonality (|dot| <= tol) allows 0.
@@ -285,8 +326,10 @@ class _Checker:
     def record(self, path: str, value: Any, cls: type, allowed: Collection[str], **fixed: Any) -> Any:
         """Build dataclass `cls` from mapping `value`, checking keys: unknown, missing, bad values."""
         if not isinstance(value, Mapping):
-            self.problems.add(path, f"{value!r} is not a mapping")
+            self.problems.add(path, f"{shown(value)} is not a mapping")
             return None
+        if cls in _PLACING_KINDS and "frame" not in value:
+            self.frameless_placing.append(path)
         ok = True
         for key in value:
             if key not in allowed and key != "type":
@@ -312,8 +355,8 @@ class _Checker:
         path = self.path(where)
         kinds = COST_KINDS if section == "costs" else CONSTRAINT_KINDS
         kind = value.get("type") if isinstance(value, Mapping) else None
-        if kind not in kinds:
-            self.problems.add(f"{path}.type", f"{kind!r} is not a {section[:-1]} type {choices(kinds)}")
+        if not isinstance(kind, str) or kind not in kinds:
+            self.problems.add(f"{path}.type", f"{shown(kind)} is not a {section[:-1]} type {choices(kinds)}")
             return None
         cls = kinds[kind]
         excluded = _CONSTRAINT_ONLY_FIELDS if section == "costs" else _COST_ONLY_FIELDS
@@ -332,13 +375,13 @@ class _Checker:
         else:
             names = self.category_keypoints if listed == "all" else self.keypoint_list(self.path("keypoints"), listed)
             if names is not None and len(set(names)) != len(names):
-                self.problems.add(self.path("keypoints"), f"{list(names)!r} names a keypoint twice")
+                self.problems.add(self.path("keypoints"), f"{shown(list(names))} names a keypoint twice")
             self.spec_keypoints = tuple(dict.fromkeys(names or ()))
         sections: dict[str, tuple[Term, ...]] = {}
         for section in ("costs", "constraints"):
             items = data.get(section, [])
-            if not isinstance(items, Sequence) or isinstance(items, str):
-                self.problems.add(self.path(section), f"{items!r} is not a list of terms")
+            if not isinstance(items, list | tuple):
+                self.problems.add(self.path(section), f"{shown(items)} is not a list of terms")
                 items = []
             sections[section] = tuple(self.term(section, i, item) for i, item in enumerate(items))
         if not sections["costs"] and not sections["constraints"]:
@@ -348,6 +391,14 @@ class _Checker:
             approach = self.record(
                 self.path("approach"), data["approach"], Approach, ("direction", "distance_m", "frame")
             )
+        if self.fixture_frames_named:
+            for path in self.frameless_placing:
+                self.problems.add(
+                    f"{path}.frame",
+                    f"missing: this spec uses the fixture frames {', '.join(sorted(self.fixture_frames_named))}, so "
+                    f"a point or plane term must name its frame (frame: world for the world frame) "
+                    f"{choices(self.frame_names)}",
+                )
         if len(self.problems.items) > before:
             return None
         return KpamSpec(self.category, self.spec_keypoints, sections["costs"], sections["constraints"], approach)
@@ -369,7 +420,7 @@ def parse_spec(
     """
     problems = _Problems(source)
     if not isinstance(data, Mapping):
-        problems.add(path_prefix.rstrip(".") or "kpam", f"{data!r} is not a mapping")
+        problems.add(path_prefix.rstrip(".") or "kpam", f"{shown(data)} is not a mapping")
         return None, problems.items
     checker = _Checker(problems, category, category_keypoints, frame_names, path_prefix)
     return checker.spec(data), problems.items

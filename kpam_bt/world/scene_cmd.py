@@ -4,6 +4,7 @@ The object is the asset directory given, or else the seed's test-split instance 
 category, generated into a temporary folder. It is dropped in the start area in the task's start
 pose and settles; then both cameras render (with depth noise), the wrist depth is back-projected
 to a world point cloud, and everything goes into the recording (see kpam_bt/viz/recorder.py).
+--seed and --rerun are checked before any work, as for `kpam-bt run`.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from kpam_bt.eval.trial import trial_asset
+from kpam_bt.eval.trial_cmd import check_flags
 from kpam_bt.perception.pointcloud import backproject
 from kpam_bt.registry import registrations
 from kpam_bt.task import Task, load_task
@@ -47,6 +49,7 @@ def record_scene(task: Task, asset: ObjectAsset, seed: int, rerun_path: Path) ->
 
 
 def main(args: argparse.Namespace) -> int:
+    check_flags(args)
     task = load_task(args.task)
     rerun_path = Path(args.rerun_path)
     with tempfile.TemporaryDirectory(prefix="kpam_bt_scene_") as scratch:
