@@ -20,8 +20,8 @@ from py_trees.blackboard import Blackboard, Client
 from py_trees.common import Access, Status
 
 from kpam_bt.skills.base import ERROR_KEY, Resources, Skill
-from kpam_bt.skills.codes import ErrorCode, ErrorReport
-from kpam_bt.trees.idioms import PLUMBING, RECOVERIES_KEY, RecoveryRecord
+from kpam_bt.skills.codes import RECOVERIES_KEY, ErrorCode, ErrorReport, RecoveryRecord
+from kpam_bt.trees.idioms import PLUMBING
 
 EXECUTIVE = "executive"
 """The `ErrorReport.skill` of failures the executive itself reports (TIMEOUT, UNREPORTED)."""

@@ -59,3 +59,8 @@ def load(kind: str, name: str) -> Any:
     if name not in found:
         raise RegistryError(f"unknown {kind} '{name}' {choices(found) if found else '(none installed)'}")
     return found[name].load()
+
+
+def category_keypoints() -> dict[str, tuple[str, ...]]:
+    """Every installed category's keypoint names (e.g. for a recording's AnnotationContext)."""
+    return {name: tuple(registration.load().keypoint_names) for name, registration in registrations("category").items()}

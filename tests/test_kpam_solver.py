@@ -29,6 +29,8 @@ from kpam_bt.task import load_task
 from kpam_bt.transforms import inv, make_X, transform_points
 from kpam_bt.world.layout import CellLayout, RackLayout, fixture_frames
 
+WORLD = {"world": np.eye(4)}  # the frames of the world-frame specs below
+
 MUG = ("top_center", "bottom_center", "handle_center")
 
 
@@ -52,7 +54,7 @@ def moved(T: np.ndarray, keypoints: dict[str, np.ndarray]) -> dict[str, np.ndarr
 def test_one_point_constraint_gives_a_pure_translation():
     keypoints = mug_W(np.random.default_rng(1))
     target = np.array([0.4, -0.2, 0.3])
-    problem = build_problem(spec(constraints=[PointToPoint("constraints[0]", "handle_center", tuple(target))]))
+    problem = build_problem(spec(constraints=[PointToPoint("constraints[0]", "handle_center", tuple(target))]), WORLD)
     solution = solve_problem(problem, keypoints)
     assert solution.status == "optimal"
     np.testing.assert_allclose(solution.T_action[:3, :3], np.eye(3), atol=1e-12)
@@ -71,7 +73,7 @@ def test_axis_alignment_gives_the_known_rotation():
     problem = build_problem(spec(
         costs=[AxisAlignment("costs[0]", ("bottom_center", "top_center"), tuple(target_axis))],
         constraints=[PointToPoint("constraints[0]", "bottom_center", tuple(keypoints["bottom_center"]))],
-    ))
+    ), WORLD)
     solution = solve_problem(problem, keypoints, initial_T=np.eye(4), preference=MinimalRotation())
     assert solution.status == "optimal" and solution.cost < 1e-12
     axis = np.cross(u, target_axis)
@@ -86,21 +88,21 @@ def test_inactive_half_space_changes_nothing_and_an_active_one_holds_with_equali
     costs = [PointToPoint("costs[0]", "bottom_center", (0.5, 0.0, 0.0)),
              PointToPoint("costs[1]", "top_center", (0.5, 0.0, 0.1)),
              PointToPoint("costs[2]", "handle_center", (0.555, 0.0, 0.05))]
-    free = solve_problem(build_problem(spec(costs)), keypoints)
+    free = solve_problem(build_problem(spec(costs), WORLD), keypoints)
     assert free.cost < 1e-20  # the targets are the mug itself, moved
 
     far = HalfSpace("constraints[0]", MUG, (0.0, 0.0, -1.0), 1.0)  # z >= -1: inactive
-    inactive = solve_problem(build_problem(spec(costs, [far])), keypoints)
+    inactive = solve_problem(build_problem(spec(costs, [far]), WORLD), keypoints)
     np.testing.assert_allclose(inactive.T_action, free.T_action, atol=1e-9)
     assert inactive.cost == pytest.approx(free.cost, abs=1e-15)
 
     floor = HalfSpace("constraints[0]", MUG, (0.0, 0.0, -1.0), -0.02)  # z >= 0.02 cuts the optimum
-    active = solve_problem(build_problem(spec(costs, [floor])), keypoints)
+    active = solve_problem(build_problem(spec(costs, [floor]), WORLD), keypoints)
     assert active.status == "optimal" and active.cost > 1e-6
     lowest = min(transform_points(active.T_action, p)[2] for p in keypoints.values())
     assert lowest == pytest.approx(0.02, abs=1e-8)
-    reference = solve_slsqp(reference_problem(spec(costs, [floor]), keypoints), initial_guess(build_problem(
-        spec(costs, [floor])), keypoints))
+    reference = solve_slsqp(reference_problem(spec(costs, [floor]), keypoints, WORLD), initial_guess(build_problem(
+        spec(costs, [floor]), WORLD), keypoints))
     assert active.cost == pytest.approx(reference.cost, abs=1e-9)
 
 
@@ -111,7 +113,7 @@ def test_inactive_half_space_changes_nothing_and_an_active_one_holds_with_equali
 def test_contradictory_constraints_are_infeasible_naming_both(second):
     first = PointToPoint("constraints[0]", "handle_center", (0.3, 0.1, 0.3))
     problem = build_problem(spec(costs=[PointToPoint("costs[0]", "top_center", (0.3, 0.1, 0.4))],
-                                 constraints=[first, second]))
+                                 constraints=[first, second]), WORLD)
     solution = solve_problem(problem, mug_W(np.random.default_rng(4)))
     assert solution.status == "infeasible"
     assert solution.conflicting == (first.describe(), second.describe())
@@ -167,12 +169,12 @@ def test_every_constraint_kind_agrees_with_slsqp():
     Several curved constraints active at once (a tolerance ball, axis cones) can slow the SQP to
     tens of iterations, so this test allows 200."""
     full = every_kind_spec()
-    problem = build_problem(full)
+    problem = build_problem(full, fixture_frames())
     rng = np.random.default_rng(7)
     for _ in range(20):
         keypoints = random_keypoints_W("mug", rng)
         ours = solve_problem(problem, keypoints, settings=SolverSettings(max_iterations=200))
-        reference_spec = reference_problem(full, keypoints)
+        reference_spec = reference_problem(full, keypoints, fixture_frames())
         reference = solve_slsqp(reference_spec, initial_guess(problem, keypoints))
         assert ours.status == "optimal" and ours.max_violation <= 1e-6
         assert reference_spec.cost(ours.T_action[:3, :3], ours.T_action[:3, 3]) == pytest.approx(ours.cost, abs=1e-12)
@@ -183,12 +185,12 @@ def test_every_constraint_kind_agrees_with_slsqp():
 @pytest.mark.parametrize("name", ["mug_on_shelf", "mug_on_rack", "shoe_on_rack"])
 def test_agrees_with_slsqp_on_200_random_instances(name):
     task = load_task(name)
-    problem = build_problem(task.kpam)
+    problem = build_problem(task.kpam, fixture_frames())
     rng = np.random.default_rng(8)
     for _ in range(200):
         keypoints = random_keypoints_W(task.category, rng)
         ours = solve_problem(problem, keypoints)
-        reference_spec = reference_problem(task.kpam, keypoints)
+        reference_spec = reference_problem(task.kpam, keypoints, fixture_frames())
         reference = solve_slsqp(reference_spec, initial_guess(problem, keypoints))
         assert ours.status == "optimal" and ours.max_violation <= 1e-6
         ours_cost = reference_spec.cost(ours.T_action[:3, :3], ours.T_action[:3, 3])
@@ -199,7 +201,7 @@ def test_agrees_with_slsqp_on_200_random_instances(name):
 
 def test_mug_on_rack_hangs_the_mug_as_it_would_hang():
     task = load_task("mug_on_rack")
-    problem = build_problem(task.kpam)
+    problem = build_problem(task.kpam, fixture_frames())
     X_WP = fixture_frames()["rack/peg_base"]
     peg_W = X_WP[:3, 0]
     rng = np.random.default_rng(9)
@@ -223,7 +225,7 @@ def test_mug_on_rack_hangs_the_mug_as_it_would_hang():
 
 def test_shoe_on_rack_puts_the_shoe_upright_on_the_surface():
     task = load_task("shoe_on_rack")
-    problem = build_problem(task.kpam)
+    problem = build_problem(task.kpam, fixture_frames())
     surface_z = fixture_frames()["shoe_rack/surface"][2, 3]
     rng = np.random.default_rng(10)
     for _ in range(20):
@@ -238,7 +240,7 @@ def test_shoe_on_rack_puts_the_shoe_upright_on_the_surface():
 
 def test_mug_on_shelf_yaw_follows_a_preference_without_changing_the_spec():
     task = load_task("mug_on_shelf")
-    problem = build_problem(task.kpam)
+    problem = build_problem(task.kpam, fixture_frames())
     keypoints = random_keypoints_W("mug", np.random.default_rng(11))
     keypoints["handle_center"] = keypoints["bottom_center"] + np.array([0.05, 0.02, 0.03])
     plain = solve_problem(problem, keypoints)
@@ -265,7 +267,7 @@ def test_mug_on_shelf_yaw_follows_a_preference_without_changing_the_spec():
 
 def test_a_preference_cannot_move_what_the_spec_fixes():
     task = load_task("mug_on_rack")
-    problem = build_problem(task.kpam)
+    problem = build_problem(task.kpam, fixture_frames())
     keypoints = random_keypoints_W("mug", np.random.default_rng(12))
     plain = solve_problem(problem, keypoints)
     preferred = solve_problem(problem, keypoints, preference=MinimalRotation(weight=1.0))
@@ -273,20 +275,20 @@ def test_a_preference_cannot_move_what_the_spec_fixes():
 
 
 def test_bad_keypoints_are_user_errors():
-    problem = build_problem(load_task("mug_on_rack").kpam)
+    problem = build_problem(load_task("mug_on_rack").kpam, fixture_frames())
     keypoints = mug_W(np.random.default_rng(13))
     with pytest.raises(KeypointsError, match="keypoints: missing handle_center"):
         solve_problem(problem, {k: v for k, v in keypoints.items() if k != "handle_center"})
     with pytest.raises(KeypointsError, match=r"keypoints.top_center: \[1, 2\] is not a finite"):
         solve_problem(problem, {**keypoints, "top_center": [1, 2]})
-    shelf = build_problem(load_task("mug_on_shelf").kpam)
+    shelf = build_problem(load_task("mug_on_shelf").kpam, fixture_frames())
     with pytest.raises(KeypointsError, match="joins two keypoints at the same position"):
         solve_problem(shelf, {**keypoints, "top_center": keypoints["bottom_center"]})
 
 
 def test_solution_reports_each_term():
     task = load_task("shoe_on_rack")
-    solution = solve_kpam(task.kpam, random_keypoints_W("shoe", np.random.default_rng(14)))
+    solution = solve_kpam(task.kpam, random_keypoints_W("shoe", np.random.default_rng(14)), frames=fixture_frames())
     assert set(solution.residuals) == {t.where for t in task.kpam.terms}
     assert sum(solution.residuals[c.where] for c in task.kpam.costs) == pytest.approx(solution.cost, rel=1e-12)
     assert solution.residuals["constraints[0]"] == solution.max_violation
@@ -316,8 +318,8 @@ def test_slsqp_analytic_gradients_match_differences(name):
     task_spec = SPECS[name]()
     rng = np.random.default_rng(15)
     keypoints = random_keypoints_W(task_spec.category, rng)
-    reference = reference_problem(task_spec, keypoints)
-    T0 = initial_guess(build_problem(task_spec), keypoints)
+    reference = reference_problem(task_spec, keypoints, fixture_frames())
+    T0 = initial_guess(build_problem(task_spec, fixture_frames()), keypoints)
 
     def pose(x):
         return slsqp._rotation(x[3:]) @ T0[:3, :3], T0[:3, 3] + x[:3]
@@ -333,7 +335,7 @@ def test_slsqp_analytic_gradients_match_differences(name):
         for f, J in zip(functions, jacobians):
             np.testing.assert_allclose(J(at(x)), central_differences(lambda x: f(*pose(x)), x, 1e-6), atol=1e-7)
     analytic = solve_slsqp(reference, T0, analytic=True)
-    ours = solve_problem(build_problem(task_spec), keypoints, settings=SolverSettings(max_iterations=200))
+    ours = solve_problem(build_problem(task_spec, fixture_frames()), keypoints, settings=SolverSettings(max_iterations=200))
     if analytic.success and analytic.max_violation <= 1e-6:
         assert ours.cost <= analytic.cost + 1e-6
 
@@ -341,7 +343,7 @@ def test_slsqp_analytic_gradients_match_differences(name):
 @pytest.mark.parametrize("name", SPECS)
 def test_newton_curvature_matches_differences(name):
     """The rows' second-order terms the SQP adds to Gauss-Newton: sum_k w_k d^2 f_k / d zeta^2."""
-    problem = build_problem(SPECS[name]())
+    problem = build_problem(SPECS[name](), fixture_frames())
     rng = np.random.default_rng(16)
     model = _Model(problem, keypoint_matrix(problem, random_keypoints_W(problem.spec.category, rng)))
     e = model.evaluate(_best_guess(problem, model))
@@ -359,14 +361,14 @@ def test_newton_curvature_matches_differences(name):
 def test_results_depend_on_the_input_only():
     """The problem's QP object is reused across solves, its preconditioner recomputed at each
     solve's first QP: a solve repeated after others gives the same bits."""
-    problem = build_problem(load_task("shoe_on_rack").kpam)
+    problem = build_problem(load_task("shoe_on_rack").kpam, fixture_frames())
     rng = np.random.default_rng(17)
     keypoints = [random_keypoints_W("shoe", rng) for _ in range(4)]
     first = solve_problem(problem, keypoints[0])
     for other in keypoints[1:]:
         solve_problem(problem, other)
     again = solve_problem(problem, keypoints[0])
-    fresh = solve_problem(build_problem(load_task("shoe_on_rack").kpam), keypoints[0])
+    fresh = solve_problem(build_problem(load_task("shoe_on_rack").kpam, fixture_frames()), keypoints[0])
     assert first.iterations >= 1
     np.testing.assert_array_equal(again.T_action, first.T_action)
     np.testing.assert_array_equal(fresh.T_action, first.T_action)
@@ -376,12 +378,12 @@ def test_the_mug_on_rack_fit_is_its_optimum():
     """Point costs about one held point: the rigid fit holding the handle on the peg is the optimum
     (orthogonal Procrustes), which the KKT check certifies without a QP; SLSQP from elsewhere agrees."""
     task = load_task("mug_on_rack")
-    problem = build_problem(task.kpam)
+    problem = build_problem(task.kpam, fixture_frames())
     rng = np.random.default_rng(18)
     for _ in range(10):
         keypoints = random_keypoints_W("mug", rng)
         ours = solve_problem(problem, keypoints)
         assert ours.status == "optimal" and ours.iterations == 0
-        reference = solve_slsqp(reference_problem(task.kpam, keypoints), np.eye(4), analytic=True)
+        reference = solve_slsqp(reference_problem(task.kpam, keypoints, fixture_frames()), np.eye(4), analytic=True)
         if reference.success and reference.max_violation <= 1e-6:
             assert ours.cost <= reference.cost + 1e-9

@@ -14,8 +14,8 @@ from kpam_bt.manipulation.carry import move_tool_to, release, retreat
 from kpam_bt.manipulation.held import held_object_from_points, rigid_fit
 from kpam_bt.manipulation.motion import DONE, RUNNING, Motion, MotionSequence, MotionState, MotionStatus, PlanningError, run_to_end
 from kpam_bt.manipulation.pick import pick, reachable
-from kpam_bt.manipulation.scripted import ground_truth_keypoints
 from kpam_bt.manipulation.stages import tool_pose_now
+from kpam_bt.manipulation.scene import see_object
 from kpam_bt.manipulation.toolbox import Toolbox
 from kpam_bt.motion.cartesian import CartesianPathError
 from kpam_bt.motion.grasp import Grasp, plan_grasps
@@ -27,6 +27,7 @@ from kpam_bt.world.camera import CameraConfig, CameraIntrinsics
 from kpam_bt.world.cell import Cell
 from kpam_bt.world.objects.asset import load_asset
 from kpam_bt.world.robot import HOME_Q
+from kpam_bt.world.sim_robot import SimRobot
 
 SMALL_WRIST = CameraConfig(intrinsics=CameraIntrinsics.from_fov(320, 240, 42.5))
 MAX_STEPS = 20 * 240
@@ -41,8 +42,13 @@ def mug_asset(tmp_path_factory):
 def mug_cell(mug_asset):
     with Cell.build(fixtures=("shelf",), camera_configs={"wrist": SMALL_WRIST}) as cell:
         cell.drop_object(mug_asset, np.random.default_rng(3))
-        with Toolbox.for_cell(cell) as toolbox:
+        with Toolbox(SimRobot(cell)) as toolbox:
             yield cell, toolbox
+
+
+def ground_truth_keypoints(cell: Cell) -> dict[str, np.ndarray]:
+    """The mug's true keypoints: the test's judge, never handed to the primitives."""
+    return {name: transform_points(cell.X_WO(), p_O) for name, p_O in cell.asset.keypoints_O.items()}
 
 
 def _grasps(cell: Cell, toolbox: Toolbox) -> tuple[list[Grasp], np.ndarray, dict[str, np.ndarray]]:
@@ -51,6 +57,7 @@ def _grasps(cell: Cell, toolbox: Toolbox) -> tuple[list[Grasp], np.ndarray, dict
     cloud = segment_object(cell.capture("wrist"), np.array([*start.center_xy, 0.04]), fixtures=("shelf",)).points_W
     grasps = plan_grasps("mug", cloud, keypoints_W, reachable=reachable(toolbox, cell.robot.q()))
     assert grasps
+    see_object(toolbox, cloud, keypoints_W)  # the planning scene: the mug where the camera saw it
     return grasps, cloud, keypoints_W
 
 
@@ -58,24 +65,24 @@ def test_a_mug_is_picked_from_its_cloud_carried_held_and_released(mug_cell):
     cell, toolbox = mug_cell
     grasps, cloud, keypoints_W = _grasps(cell, toolbox)
     z_before = cell.X_WO()[2, 3]
-    status = run_to_end(pick(toolbox, cell, grasps[0], lift_m=0.1), MAX_STEPS)
+    status = run_to_end(pick(toolbox, grasps[0], lift_m=0.1), MAX_STEPS)
     assert status.state is MotionState.DONE, status.reason
     assert cell.X_WO()[2, 3] > z_before + 0.08  # measured in the simulator: it went up with the hand
     held = held_object_from_points(cloud, keypoints_W, grasps[0].X_WG)
     X_WT_goal = tool_pose_now(toolbox) @ make_X(p=[0.0, 0.0, -0.05])
     X_WT_goal[:3, 3] += [-0.05, -0.08, 0.0]
-    status = run_to_end(move_tool_to(toolbox, cell, X_WT_goal, held=held), MAX_STEPS)
+    status = run_to_end(move_tool_to(toolbox, X_WT_goal, held=held), MAX_STEPS)
     assert status.state is MotionState.DONE, status.reason
     assert np.linalg.norm(tool_pose_now(toolbox)[:3, 3] - X_WT_goal[:3, 3]) < 0.01
     # The belief about where the mug is matches where it is (slip in the hand included).
     p_believed = held.keypoints_W(tool_pose_now(toolbox))["bottom_center"]
     assert np.linalg.norm(p_believed - ground_truth_keypoints(cell)["bottom_center"]) < 0.02
-    assert toolbox.gripper.grasp_check(cell.bodies["object"]).held
-    assert run_to_end(release(toolbox, cell), MAX_STEPS).state is MotionState.DONE
-    assert run_to_end(retreat(toolbox, cell, np.array([0.0, 0.0, 1.0]), 0.08), MAX_STEPS).state is MotionState.DONE
+    assert toolbox.gripper.grasp_check().held
+    assert run_to_end(release(toolbox), MAX_STEPS).state is MotionState.DONE
+    assert run_to_end(retreat(toolbox, np.array([0.0, 0.0, 1.0]), 0.08), MAX_STEPS).state is MotionState.DONE
     cell.settle()
     assert cell.X_WO()[2, 3] < 0.01  # dropped back onto the table
-    assert not toolbox.gripper.grasp_check(cell.bodies["object"]).held
+    assert not toolbox.gripper.grasp_check().held
 
 
 def test_closing_on_air_fails_with_grasp_failed(mug_cell):
@@ -84,7 +91,7 @@ def test_closing_on_air_fails_with_grasp_failed(mug_cell):
     beside = grasps[0].X_WG.copy()
     beside[:3, 3] += [0.0, 0.0, 0.06]  # 6 cm above the rim: the fingers close on nothing
     air = Grasp(beside, grasps[0].width_m, grasps[0].opening_m, grasps[0].score, grasps[0].kind, 0.05)
-    motion = pick(toolbox, cell, air)
+    motion = pick(toolbox, air)
     status = run_to_end(motion, MAX_STEPS)
     assert status.state is MotionState.FAILED
     assert status.code is ErrorCode.GRASP_FAILED
@@ -96,7 +103,7 @@ def test_stop_mid_motion_halts_the_arm_where_it_is(mug_cell):
     cell, toolbox = mug_cell
     X_WT_goal = tool_pose_now(toolbox)
     X_WT_goal[:3, 3] += [0.0, -0.3, -0.1]
-    motion = move_tool_to(toolbox, cell, X_WT_goal)
+    motion = move_tool_to(toolbox, X_WT_goal)
     assert motion.advance(60).state is MotionState.RUNNING
     assert motion.steps_taken == 60
     q_moving = cell.robot.q()
@@ -194,16 +201,3 @@ def test_the_held_object_moves_rigidly_and_its_proxy_is_checked_against_the_cell
     assert not hits.collision_free
     assert any(c.link == "attached" for c in hits.collisions)
     assert p.getNumConstraints(physicsClientId=cell.client) == 1  # the finger coupling, from Robot.load
-
-
-def test_the_acceptance_instance_is_the_seed_th_with_the_tag(tmp_path):
-    from kpam_bt.errors import UserInputError
-    from kpam_bt.manipulation.scripted import acceptance_instance
-    from kpam_bt.task import load_task
-
-    rack, shelf = load_task("mug_on_rack"), load_task("mug_on_shelf")
-    assert acceptance_instance(shelf, 4, tmp_path).name == "mug_test_0004"  # every instance
-    assert acceptance_instance(rack, 4, tmp_path).name == "mug_test_0005"  # regular mugs only: index 4 is small
-    assert acceptance_instance(rack, 0, tmp_path, tag="small").name == "mug_test_0004"
-    with pytest.raises(UserInputError, match="tagged 'espresso'"):
-        acceptance_instance(rack, 0, tmp_path, tag="espresso", max_index=6)

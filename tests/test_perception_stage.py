@@ -174,10 +174,12 @@ def test_the_learned_stage_wires_its_segmenter_and_detector_into_perceive_fuse_a
     from kpam_bt.eval.trial import ground_truth_keypoints, trial_asset, trial_cell
     from kpam_bt.perception.oracle import OracleDetectorConfig, OracleKeypointDetector
     from kpam_bt.skills import perception_stage as stage
-    from kpam_bt.trees import dataflow as keys
+    from kpam_bt.skills import dataflow as keys
     from kpam_bt.viz.recorder import Recorder
     from kpam_bt.viz.rrd import contents, verify
-    from kpam_bt.world.scene_cmd import category_keypoints
+    from kpam_bt.manipulation.toolbox import Toolbox
+    from kpam_bt.registry import category_keypoints
+    from kpam_bt.world.sim_robot import SimRobot
 
     task = load_task("mug_on_rack")
     with trial_cell(task, trial_asset(task, 2, None, tmp_path), 2) as cell:
@@ -187,8 +189,9 @@ def test_the_learned_stage_wires_its_segmenter_and_detector_into_perceive_fuse_a
         captured = []
         path = tmp_path / "look.rrd"
         with Recorder(path, category_keypoints()) as recorder:
-            resources = Resources(task=task, cell=cell, recorder=recorder, extras={PERCEPTION_STAGE: "learned",
-                                  stage.ON_CAPTURE: captured.append})
+            robot = SimRobot(cell, on_capture=captured.append)
+            resources = Resources(task=task, robot=robot, recorder=recorder,
+                                  extras={PERCEPTION_STAGE: "learned", "toolbox": Toolbox(robot)})
             look = py_trees.composites.Sequence(
                 "look", memory=True, children=[registry.load("skill", name)() for name in ("Perceive", "FuseKeypoints")]
             )

@@ -140,7 +140,7 @@ def test_show_draws_each_tree_for_its_shipped_task(installed, capsys, tree):
     assert out.startswith(f"{tree} (for task {task}): ")
     assert f"{{-}} {tree}\n" in out
     assert "Skills in this tree:" in out
-    assert "  Perceive: Capture a view and detect keypoints." in out
+    assert "  Perceive: Capture a view, segment the object and detect its keypoints with confidence." in out
     if tree.endswith("_no_reperceive"):
         assert "    as 'Approach': action->kpam_solution" in out
         assert "--> RePerceive" not in out

@@ -151,12 +151,12 @@ def test_describe_lists_config_defaults_ports_and_error_codes():
 
 def test_setup_takes_the_run_resources_and_require_names_what_is_missing():
     scale = Scale()
-    scale.setup(resources=Resources(cell="the cell"))
-    assert scale.resources.require("cell", scale.name) == "the cell"
+    scale.setup(resources=Resources(robot="the robot"))
+    assert scale.resources.require("robot", scale.name) == "the robot"
     with pytest.raises(MissingResourceError, match=r"skill 'Scale' needs resources.recorder"):
         scale.resources.require("recorder", scale.name)
     with pytest.raises(SkillContractError, match="takes a Resources"):
-        scale.setup(resources={"cell": 1})
+        scale.setup(resources={"robot": 1})
 
 
 def test_a_running_skill_preempted_by_a_higher_priority_branch_is_terminated_with_invalid():

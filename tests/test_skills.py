@@ -23,7 +23,7 @@ from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Resources, Skill
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.task import load_task
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 from kpam_bt.transforms import make_X, rot_z, transform_points
 
 SKILLS = (
@@ -172,7 +172,7 @@ def test_solve_kpam_refuses_keypoints_below_its_threshold_and_notes_what_it_acte
 
 def test_plan_grasp_refuses_a_handle_below_its_threshold(mug_cells):
     task = load_task("mug_on_rack")
-    resources = Resources(task=task, cell=mug_cells[2].cell, extras={"toolbox": object()})  # refused before planning
+    resources = Resources(task=task, robot=mug_cells[2].resources.robot, extras={"toolbox": object()})  # refused before planning
     put(keys.KEYPOINTS, estimate(mug_at(make_X(p=[0.5, 0.05, 0.0])), {"handle_center": 0.1}))
     plan = registry.load("skill", "PlanGrasp")()
     assert tick(plan, resources) == Status.FAILURE
@@ -184,23 +184,30 @@ def test_plan_grasp_refuses_a_handle_below_its_threshold(mug_cells):
 def mug_cells(tmp_path_factory):
     """Two cells of mug_on_rack with test mugs 2 and 3 dropped as their trials drop them (seeds 2 and 3), on the
     oracle perception stage (these tests assert what the oracle measures)."""
+    from types import SimpleNamespace
+
     from kpam_bt.eval.trial import ground_truth_keypoints, trial_asset, trial_cell
+    from kpam_bt.manipulation.toolbox import Toolbox
     from kpam_bt.skills.perception_stage import ORACLE_GROUND_TRUTH, PERCEPTION_STAGE
+    from kpam_bt.world.sim_robot import SimRobot
 
     task = load_task("mug_on_rack")
     cells = {}
     for seed in (2, 3):
         cell = trial_cell(task, trial_asset(task, seed, None, tmp_path_factory.mktemp("mug")), seed)
-        extras = {ORACLE_GROUND_TRUTH: ground_truth_keypoints(cell), PERCEPTION_STAGE: "oracle"}
-        cells[seed] = Resources(task=task, cell=cell, extras=extras)
+        robot = SimRobot(cell)
+        extras = {ORACLE_GROUND_TRUTH: ground_truth_keypoints(cell), PERCEPTION_STAGE: "oracle", "toolbox": Toolbox(robot)}
+        cells[seed] = SimpleNamespace(cell=cell, resources=Resources(task=task, robot=robot, extras=extras))
     yield cells
-    for resources in cells.values():
-        resources.cell.close()
+    for trial in cells.values():
+        trial.resources.extras["toolbox"].close()
+        trial.cell.close()
 
 
 def test_perceive_sees_the_mug_from_home_and_the_handle_only_when_it_is_in_view(mug_cells):
     confidences = {}
-    for seed, resources in mug_cells.items():
+    for seed, trial in mug_cells.items():
+        resources = trial.resources
         Blackboard.clear()
         look = py_trees.composites.Sequence(
             "look", memory=True, children=[registry.load("skill", name)() for name in ("Perceive", "FuseKeypoints")]
@@ -220,12 +227,11 @@ def test_perceive_sees_the_mug_from_home_and_the_handle_only_when_it_is_in_view(
     # Mug 2's handle faces the camera; mug 3's is hidden behind its body (as the oracle measures it).
     assert confidences[2] > 0.8 and confidences[3] < 0.3
     check = registry.load("skill", "CheckKeypointConfidence")()
-    assert tick(check, mug_cells[3]) == Status.FAILURE and get("error").code == ErrorCode.LOW_CONFIDENCE
+    assert tick(check, mug_cells[3].resources) == Status.FAILURE and get("error").code == ErrorCode.LOW_CONFIDENCE
 
 
 def test_perceive_fails_typed_when_the_camera_misses_the_object(mug_cells):
-    resources = mug_cells[2]
-    cell = resources.cell
+    resources, cell = mug_cells[2].resources, mug_cells[2].cell
     q = cell.robot.q()
     try:
         cell.robot.set_q(q + np.array([1.2, 0, 0, 0, 0, 0, 0]))  # turn the arm away from the table centre

@@ -40,8 +40,13 @@ class Countdown(Motion):
 
 
 @dataclass
-class Clock:
-    steps: int = 0
+class Robot:
+    """Stands in for the robot interface: the finger force Release reports."""
+
+    force_N: float = 70.0
+
+    def gripper_force(self) -> float:
+        return self.force_N
 
 
 class Move(MotionSkill):
@@ -53,22 +58,22 @@ class Move(MotionSkill):
         return self.resources.extras["motion"]
 
 
-def move(motion: Motion, **config) -> tuple[Move, Clock]:
+def move(motion: Motion, **config) -> tuple[Move, Robot]:
     skill = Move(config=Move.Config(**config))
-    clock = Clock()
-    skill.setup(resources=Resources(cell=clock, extras={"toolbox": object(), "motion": motion}))
-    return skill, clock
+    robot = Robot()
+    skill.setup(resources=Resources(robot=robot, extras={"toolbox": object(), "motion": motion}))
+    return skill, robot
 
 
-def test_a_motion_advances_a_bounded_number_of_steps_per_tick_and_keeps_the_cell_clock():
+def test_a_motion_advances_a_bounded_number_of_steps_per_tick():
     motion = Countdown(60)
-    skill, clock = move(motion, steps_per_tick=24)
+    skill, _ = move(motion, steps_per_tick=24)
     statuses = []
     for _ in range(3):
         skill.tick_once()
         statuses.append(skill.status)
     assert statuses == [Status.RUNNING, Status.RUNNING, Status.SUCCESS]
-    assert motion.calls == [24, 24, 24] and clock.steps == 60
+    assert motion.calls == [24, 24, 24] and motion.steps_taken == 60
 
 
 def test_a_failed_motion_is_the_skills_typed_failure():
@@ -132,16 +137,15 @@ def test_release_fails_at_once_when_the_fingers_do_not_let_go(monkeypatch, categ
     fingers = Fingers(held_m, opened_m)
     commanded = []
 
-    def release(toolbox, cell, width_m):
+    def release(toolbox, width_m):
         commanded.append(width_m)
         fingers.width = fingers.opened_m
         return Countdown(30)  # two ticks of 24 steps
 
     monkeypatch.setattr(carry, "release", release)
-    monkeypatch.setattr(Release, "_touched", lambda self: ["object"])
     skill = Release()
     task = SimpleNamespace(category=category)
-    skill.setup(resources=Resources(task=task, cell=Clock(), extras={"toolbox": SimpleNamespace(gripper=fingers)}))
+    skill.setup(resources=Resources(task=task, robot=Robot(), extras={"toolbox": SimpleNamespace(gripper=fingers)}))
     assert skill.tick_once() is None and skill.status == Status.RUNNING
     skill.tick_once()
     assert commanded == [pytest.approx(0.08 if category == "mug" else held_m + 0.04)]
@@ -150,7 +154,7 @@ def test_release_fails_at_once_when_the_fingers_do_not_let_go(monkeypatch, categ
     else:
         assert skill.status == Status.FAILURE
         error = Blackboard.get("/error")
-        assert error.code is ErrorCode.COLLISION and "touching object" in error.message
+        assert error.code is ErrorCode.COLLISION and "pushing with 70 N: something holds them" in error.message
 
 
 @pytest.mark.parametrize(("steps", "code"), [(0, ErrorCode.UNREACHABLE), (5, ErrorCode.COLLISION)])

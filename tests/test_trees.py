@@ -11,7 +11,7 @@ from test_trees_mocks import BUILDERS, MOCK_SKILLS, TASKS, Scripted, Task, clean
 from kpam_bt.errors import RegistryError
 from kpam_bt.executive import ExecutionResult, preorder, run_tree
 from kpam_bt.skills.codes import ErrorCode as E
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 from kpam_bt.trees.compose import SkillSource
 from kpam_bt.trees.idioms import RecoveryNode, recovery, with_recoveries
 from kpam_bt.trees.wiring import TreeWiringError, check_wiring
@@ -284,15 +284,16 @@ def test_miswired_trees_are_refused_with_every_problem_listed():
         "Broken",
         memory=True,
         children=[
-            make("PlanGrasp"),  # nobody writes keypoints nor kpam_solution
+            make("PlanGrasp"),  # nobody writes keypoints, kpam_solution nor object_points
             make("Grasp", remap={"grasp_index": keys.GRASP_CANDIDATES}),  # an int read from a tuple
         ],
     )
     with pytest.raises(TreeWiringError) as caught:
         check_wiring(root)
     problems = caught.value.problems
-    assert len(problems) == 3
-    assert any("'/keypoints'" in p for p in problems) and any("'/kpam_solution'" in p for p in problems)
+    unwritten = {(skill, key) for skill in ("PlanGrasp", "Grasp") for key in ("keypoints", "object_points")} | {("PlanGrasp", "kpam_solution")}
+    assert len(problems) == len(unwritten) + 1
+    assert all(any(p.startswith(f"{skill} reads '/{key}'") for p in problems) for skill, key in unwritten)
     assert any("PlanGrasp writes '/grasp_candidates'" in p and "reads it as <class 'int'>" in p for p in problems)
 
 

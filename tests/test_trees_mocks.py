@@ -1,7 +1,7 @@
 """Scripted mock skills with the data-flow contract of the real ones (shared by the tree, executive and registry tests).
 
-The inputs the real PlanGrasp and Grasp added to the first contracts (the cloud, the keypoints for the held
-object) are optional here, so that the miswiring test of test_trees.py counts the problems it was written for.
+Each mock is made from the installed skill class of its name: the same ports (required flags and defaults
+included) and error codes, with stand-ins for the port types a mock cannot make from nothing.
 
 A mock's per-tick outcomes come from ``Resources.extras["script"]``: a mapping of tree node
 name -> list of outcomes (a Status, or an ErrorCode to fail with), consumed one per update;
@@ -20,8 +20,15 @@ from py_trees.blackboard import Blackboard
 from py_trees.common import Status
 from py_trees.ports import PortInformation
 
-from kpam_bt.skills.base import Resources, Skill
+import numpy as np
+
+from kpam_bt.kpam.solution import KpamSolution
+from kpam_bt.perception.keypoints import KeypointEstimate
+from kpam_bt.registry import registrations
+from kpam_bt.skills.base import Resources, Skill, first_line
+from kpam_bt.skills.codes import RECOVERIES_KEY
 from kpam_bt.skills.codes import ErrorCode as E
+from kpam_bt.skills.grasp import ExecutedGrasp
 from kpam_bt.trees import mug_on_rack, mug_on_shelf, shoe_on_rack
 
 
@@ -75,7 +82,7 @@ class Scripted(Skill):
             return self.fail(outcome, f"scripted {outcome.name}")
         if outcome == Status.SUCCESS:
             for port, info in self.output_ports().items():
-                if port != "error":
+                if port not in ("error", RECOVERIES_KEY):  # a real skill appends to recoveries only on a fallback
                     self._set_output(port, info.data_type())
         return outcome
 
@@ -86,83 +93,28 @@ class Scripted(Skill):
         self.log.append((self.name, "shutdown"))
 
 
-def _port(data_type: type, doc: str, **kwargs: Any) -> PortInformation:
-    return PortInformation(data_type, description=doc, **kwargs)
+STAND_INS: dict[type, type] = {KeypointEstimate: Keypoints, KpamSolution: Solution, ExecutedGrasp: HeldGrasp, np.ndarray: Points}
+"""The real port types a mock cannot make from nothing, and what stands in for them (the same stand-in
+on both ends of a key, so the wiring check sees the types agree wherever the real ones do)."""
 
-
-_CONTRACTS: dict[str, tuple[str, dict, dict, set]] = {
-    "Perceive": (
-        "Capture a view and detect keypoints.",
-        {},
-        {"keypoints_view": _port(Keypoints, "this view's keypoints"), "object_points": _port(Points, "the round's cloud")},
-        {E.NO_OBJECT},
-    ),
-    "FuseKeypoints": (
-        "Fuse this round's views.",
-        {"keypoints_view": _port(Keypoints, "this view's keypoints")},
-        {"keypoint_views": _port(tuple, "this round's views"), "keypoints": _port(Keypoints, "fused keypoints")},
-        set(),
-    ),
-    "CheckKeypointConfidence": ("Check confidence.", {"keypoints": _port(Keypoints, "fused keypoints")}, {}, {E.LOW_CONFIDENCE}),
-    "MoveToViewpoint": (
-        "Move the camera.",
-        {"object_points": _port(Points, "the cloud", required=False), "keypoint_views": _port(tuple, "views", required=False)},
-        {"viewpoint_index": _port(int, "viewpoints used")},
-        {E.EXHAUSTED, E.UNREACHABLE, E.COLLISION, E.TIMEOUT},
-    ),
-    "SolveKpam": (
-        "Solve kPAM.",
-        {"keypoints": _port(Keypoints, "fused keypoints"), "kpam_solution_index": _port(int, "which solution", default_value=0)},
-        {"kpam_solution": _port(Solution, "the action")},
-        {E.INFEASIBLE, E.EXHAUSTED, E.LOW_CONFIDENCE},
-    ),
-    "PlanGrasp": (
-        "Plan grasps.",
-        {
-            "keypoints": _port(Keypoints, "fused keypoints"),
-            "kpam_solution": _port(Solution, "the action"),
-            "object_points": _port(Points, "the cloud", required=False),
-        },
-        {"grasp_candidates": _port(tuple, "candidates")},
-        {E.NO_GRASP, E.LOW_CONFIDENCE},
-    ),
-    "Grasp": (
-        "Grasp and lift.",
-        {
-            "grasp_candidates": _port(tuple, "candidates"),
-            "grasp_index": _port(int, "which candidate", default_value=0),
-            "keypoints": _port(Keypoints, "fused keypoints", required=False),
-            "object_points": _port(Points, "the cloud", required=False),
-        },
-        {"grasp": _port(HeldGrasp, "the executed grasp")},
-        {E.UNREACHABLE, E.GRASP_FAILED, E.EXHAUSTED, E.COLLISION, E.TIMEOUT},
-    ),
-    "RePerceive": (
-        "Look at the object in the hand.",
-        {"kpam_solution": _port(Solution, "the action"), "grasp": _port(HeldGrasp, "the grasp")},
-        {"action": _port(Solution, "corrected action")},
-        {E.GRASP_LOST, E.NO_OBJECT, E.UNREACHABLE, E.COLLISION, E.TIMEOUT, E.INFEASIBLE},
-    ),
-    "Approach": (
-        "Move to the pre-place pose.",
-        {"action": _port(Solution, "the action"), "grasp": _port(HeldGrasp, "the grasp")},
-        {"place_pose": _port(Pose, "X_WG goal")},
-        {E.UNREACHABLE, E.GRASP_LOST, E.COLLISION, E.TIMEOUT},
-    ),
-    "Place": (
-        "Move straight to the goal.",
-        {"place_pose": _port(Pose, "X_WG goal"), "grasp": _port(HeldGrasp, "the grasp")},
-        {},
-        {E.UNREACHABLE, E.GRASP_LOST, E.COLLISION, E.TIMEOUT},
-    ),
-    "Release": ("Open the gripper.", {}, {}, {E.COLLISION, E.TIMEOUT}),
-    "Retreat": ("Back off.", {}, {}, {E.UNREACHABLE, E.COLLISION, E.TIMEOUT}),
+REAL_SKILLS: dict[str, type[Skill]] = {
+    name: registration.load() for name, registration in registrations("skill").items() if registration.distribution == "kpam-bt"
 }
 
-MOCK_SKILLS: dict[str, type[Skill]] = {
-    name: type(name, (Scripted,), {"__doc__": doc, "INPUT_PORTS": inputs, "OUTPUT_PORTS": outputs, "errors": frozenset(errors)})
-    for name, (doc, inputs, outputs, errors) in _CONTRACTS.items()
-}
+
+def _stand_in(info: PortInformation) -> PortInformation:
+    kwargs = {"default_value": info.default_value} if info.has_default else {}
+    return PortInformation(STAND_INS.get(info.data_type, info.data_type), required=info.required, description=info.description, **kwargs)
+
+
+def _mock(name: str, real: type[Skill]) -> type[Skill]:
+    """A scripted mock with exactly the real skill's ports (types stood in for) and error codes."""
+    inputs = {port: _stand_in(info) for port, info in real.INPUT_PORTS.items()}
+    outputs = {port: _stand_in(info) for port, info in real.OUTPUT_PORTS.items() if port != "error"}
+    return type(name, (Scripted,), {"__doc__": first_line(real.__doc__), "INPUT_PORTS": inputs, "OUTPUT_PORTS": outputs, "errors": real.errors})
+
+
+MOCK_SKILLS: dict[str, type[Skill]] = {name: _mock(name, real) for name, real in REAL_SKILLS.items()}
 globals().update(MOCK_SKILLS)  # importable by name, for fake entry points: test_trees_mocks:Perceive
 
 TASKS = {"mug_on_shelf": Task("mug_on_shelf", "mug"), "mug_on_rack": Task("mug_on_rack", "mug"), "shoe_on_rack": Task("shoe_on_rack", "shoe")}

@@ -11,14 +11,19 @@ sampling planner's stream and the oracle detector's noise. The kind of start pos
 ``lying``, ``any``: kpam_bt.world.cell.OBJECT_POSES) is the task's ``scene.object_pose`` unless
 `object_pose` overrides it, so one task runs from other starts without a new task file. The perception stage (``learned`` or
 ``oracle``, kpam_bt/skills/perception_stage.py) reaches the skills in ``Resources.extras``, so
-one tree serves every stage. The tree never reads ground truth; the trial hands it to the oracle
-stage only (as a callable in ``Resources.extras``) and uses it itself after the tree ends: the
-judge scores the physics, and the keypoints the skills acted on (their ``perception_log``) are
-compared with the true keypoints at the capture they came from (the runner notes the object's
-true pose at every capture; the object does not move between a perception round and SolveKpam).
+one tree serves every stage. The tree reaches the world only through the robot interface
+(`kpam_bt.world.sim_robot.SimRobot`, kpam_bt/robot_interface.py): ``Resources.robot``; the cell
+stays here. The trial hands ground truth to the oracle stage only (as a callable in
+``Resources.extras``) and uses it itself after the tree ends: the judge scores the physics, the
+keypoints the skills acted on (their ``perception_log``) are compared with the true keypoints at
+the capture they came from (SimRobot tells the runner of every capture, and the runner notes the
+object's true pose then; the object does not move between a perception round and SolveKpam), and
+the execution error compares where the final action was to put the true keypoints with where
+they ended (`kpam_bt.eval.judges.execution_error`).
 
 A task failure is a result (``success`` false, ``failure_reason`` from the failing skill's error
-report, or from the judge when the tree finished but the physics check fails). Bad input (an
+report, or from the judge when the tree finished but the physics check fails; an object that
+does not come to rest when dropped is the failure OBJECT_NOT_SETTLED of the runner). Bad input (an
 unknown task, tree, start pose or asset directory, a tree for another category) raises a `UserInputError`.
 A recording is written only when `rerun_path` is given, atomically (kpam_bt/viz/recorder.py).
 """
@@ -45,6 +50,8 @@ WRIST_CAMERA_PX = (320, 240)  # the wrist camera's image; the fixed camera keeps
 WRIST_FOV_Y_DEG = 42.5  # the cell's default field of view
 JUDGE = "judge"
 """The ``failure_reason.skill`` (and ``code``) of a trial whose tree succeeded but whose physics check failed."""
+RUNNER = "runner"
+"""The ``failure_reason.skill`` of a trial the runner could not start (the object did not settle)."""
 
 
 @dataclass(frozen=True)
@@ -173,7 +180,7 @@ def ground_truth_keypoints(cell: Any) -> Callable[[], dict[str, np.ndarray]]:
 
 
 class CaptureLog:
-    """The object's true pose at every capture of a run (``Resources.extras[ON_CAPTURE]``), to score perception."""
+    """The object's true pose at every capture of a run (SimRobot's ``on_capture``), to score perception."""
 
     def __init__(self, cell: Any):
         self.cell = cell
@@ -207,6 +214,23 @@ def score_perception(stage: str, log: Sequence[Any], captures: CaptureLog, keypo
         record = next((record for record in log if record.moment == moment), None)
         perception[moment] = None if record is None else scored(record)
     return perception
+
+
+def _execution_error(action: Any, log: Sequence[Any], captures: CaptureLog, cell: Any) -> dict[str, float]:
+    """`judges.execution_error` of the final action: the true keypoints at the capture the last
+    SolveKpam came from (where the object stood when the action was planned from it), moved by T_action,
+    against the true keypoints now (after the judge's settling); {} without an action."""
+    from kpam_bt.eval.judges import execution_error
+    from kpam_bt.transforms import transform_points
+
+    first = next((record for record in reversed(log) if record.moment == "first"), None)
+    X_WO_planned = None if first is None else captures.X_WO_before(first.sim_time_s)
+    if action is None or X_WO_planned is None:
+        return {}
+    keypoints_O = cell.asset.keypoints_O
+    planned_from_W = {name: transform_points(X_WO_planned, p_O) for name, p_O in keypoints_O.items()}
+    final_W = {name: transform_points(cell.X_WO(), p_O) for name, p_O in keypoints_O.items()}
+    return execution_error(action.T_action, planned_from_W, final_W)
 
 
 class _TickRecorder:
@@ -279,15 +303,11 @@ def run_trial(
     from kpam_bt.executive import run_tree
     from kpam_bt.manipulation.toolbox import Toolbox, ToolboxConfig
     from kpam_bt.skills.base import Resources
-    from kpam_bt.skills.perception_stage import (
-        ON_CAPTURE,
-        ORACLE_GROUND_TRUTH,
-        PERCEPTION_STAGE,
-        load_networks,
-        perception_stage,
-    )
-    from kpam_bt.trees import dataflow as keys
-    from kpam_bt.world.scene_cmd import category_keypoints
+    from kpam_bt.skills.perception_stage import ORACLE_GROUND_TRUTH, PERCEPTION_STAGE, load_networks, perception_stage
+    from kpam_bt.skills import dataflow as keys
+    from kpam_bt.world.cell import ObjectNotSettled
+    from kpam_bt.registry import category_keypoints
+    from kpam_bt.world.sim_robot import SimRobot
 
     start_s = time.perf_counter()
     stage = perception_stage(perception)
@@ -303,8 +323,17 @@ def run_trial(
         asset = trial_asset(task, seed, object_dir, scratch)
         if stage.uses_networks:
             load_networks(task.category)  # once per process; a missing checkpoint is a user error before the cell
-        cell = stack.enter_context(trial_cell(task, asset, seed))
-        toolbox = stack.enter_context(Toolbox.for_cell(cell, ToolboxConfig(seed=seed)))
+        try:
+            cell = stack.enter_context(trial_cell(task, asset, seed))
+        except ObjectNotSettled as error:
+            failure = {"code": "OBJECT_NOT_SETTLED", "message": str(error), "skill": RUNNER}
+            return TrialResult(
+                task.name, seed, tree_name, asset.name, task.scene.object_pose, False, failure, {},
+                {"total_s": time.perf_counter() - start_s}, [], 0, {"stage": stage.name, "first": None, "reperceived": None},
+            )
+        captures = CaptureLog(cell)
+        robot = SimRobot(cell, on_capture=captures)
+        toolbox = stack.enter_context(Toolbox(robot, ToolboxConfig(seed=seed)))
         recorder = None
         on_tick = None
         if rerun_path is not None:
@@ -313,26 +342,24 @@ def run_trial(
             recorder = stack.enter_context(Recorder(rerun_path, category_keypoints()))
             on_tick = _TickRecorder(recorder, cell)
             on_tick.start()
-        captures = CaptureLog(cell)
-        extras = {
-            PERCEPTION_STAGE: stage.name,
-            ORACLE_GROUND_TRUTH: ground_truth_keypoints(cell),
-            ON_CAPTURE: captures,
-            "toolbox": toolbox,
-            "seed": seed,
-        }
-        resources = Resources(task=task, cell=cell, recorder=recorder, extras=extras)
-        log_key = Blackboard.absolute_name("/", keys.PERCEPTION_LOG)
-        Blackboard.unset(log_key)  # a tree without a writer must not see an earlier trial's
+        extras = {PERCEPTION_STAGE: stage.name, "toolbox": toolbox, "seed": seed}
+        if stage.reads_ground_truth:  # the named ablation, and only it, is handed ground truth
+            extras[ORACLE_GROUND_TRUTH] = ground_truth_keypoints(cell)
+        resources = Resources(task=task, robot=robot, recorder=recorder, extras=extras)
+        log_key, action_key = (Blackboard.absolute_name("/", key) for key in (keys.PERCEPTION_LOG, keys.ACTION))
+        for key in (log_key, action_key):
+            Blackboard.unset(key)  # a tree without a writer must not see an earlier trial's
         build_s = time.perf_counter() - start_s
         execution = run_tree(root, resources, tick_budget=tick_budget, timeout_s=timeout_s, on_tick=on_tick)
-        scored = score_perception(stage.name, Blackboard.storage.get(log_key, ()), captures, asset.keypoints_O)
+        log = Blackboard.storage.get(log_key, ())
+        scored = score_perception(stage.name, log, captures, asset.keypoints_O)
         judge_start_s = time.perf_counter()
         metrics: dict[str, float] = {}
         failure = None if execution.failure_reason is None else execution.failure_reason.as_dict()
         if execution.success:
             verdict = judge_trial(task, cell)
             metrics = dict(verdict.metrics)
+            metrics.update(_execution_error(Blackboard.storage.get(action_key), log, captures, cell))
             if not verdict.success:
                 failure = {"code": JUDGE.upper(), "message": verdict.reason or "", "skill": JUDGE}
         judge_s = time.perf_counter() - judge_start_s

@@ -29,6 +29,7 @@ from kpam_bt.errors import UserInputError
 from kpam_bt.kpam.problem import build_problem
 from kpam_bt.kpam.sampling import random_keypoints_W
 from kpam_bt.kpam.slsqp import reference_problem, solve_slsqp
+from kpam_bt.world.layout import fixture_frames
 from kpam_bt.kpam.solver import initial_guess, solve_problem
 from kpam_bt.task import load_task, shipped_tasks
 
@@ -72,7 +73,8 @@ def _drake_solver():
 
 def bench_task(name: str, count: int, seed: int) -> dict:
     task = load_task(name)
-    problem = build_problem(task.kpam)
+    frames = fixture_frames()  # the shipped cell's layout
+    problem = build_problem(task.kpam, frames)
     rng = np.random.default_rng([seed, shipped_tasks().index(name)])
     solve_drake = _drake_solver()
     ours, slsqp, analytic, drake = _Series(), _Series(), _Series(), _Series()
@@ -83,7 +85,7 @@ def bench_task(name: str, count: int, seed: int) -> dict:
         for series, gradients in ((slsqp, False), (analytic, True)):
             start_s = time.perf_counter()
             start_T = initial_guess(problem, keypoints)
-            reference = reference_problem(task.kpam, keypoints)
+            reference = reference_problem(task.kpam, keypoints, frames)
             result = solve_slsqp(reference, start_T, analytic=gradients)
             series.add(time.perf_counter() - start_s, result.success and result.max_violation <= VIOLATION_TOL,
                        result.cost)
@@ -92,7 +94,7 @@ def bench_task(name: str, count: int, seed: int) -> dict:
                  ours_cost)
         worst_violation = max(worst_violation, solution.max_violation)
         if solve_drake is not None:
-            drake_result = solve_drake(task.kpam, keypoints, start_T)
+            drake_result = solve_drake(task.kpam, keypoints, start_T, frames)
             drake.add(drake_result.solve_time_s, drake_result.success and drake_result.max_violation <= VIOLATION_TOL,
                       drake_result.cost)
     gaps, analytic_gaps = _gaps(ours, slsqp), _gaps(ours, analytic)

@@ -26,13 +26,11 @@ from kpam_bt.kpam.spec import (
     PointToPoint,
     RelativePosition,
 )
-from kpam_bt.world.layout import fixture_frames
 
 
 def solve_drake(spec: KpamSpec, keypoints_W: Mapping[str, np.ndarray], initial_T: np.ndarray,
-                frames: Mapping[str, np.ndarray] | None = None) -> ReferenceSolution:
+                frames: Mapping[str, np.ndarray]) -> ReferenceSolution:
     start_s = time.perf_counter()
-    frames = fixture_frames() if frames is None else frames
     p = {name: np.asarray(keypoints_W[name], float) for name in spec.keypoints}
     prog = MathematicalProgram()
     R = prog.NewContinuousVariables(3, 3, "R")

@@ -35,7 +35,6 @@ from kpam_bt.kpam.spec import (
     RelativePosition,
     Term,
 )
-from kpam_bt.world.layout import fixture_frames
 
 
 class KeypointsError(UserInputError):
@@ -114,9 +113,9 @@ def _plane_W(X_WF: np.ndarray, normal_F, offset_m: float, is_point: bool) -> tup
     return n_W, offset_m + (float(n_W @ X_WF[:3, 3]) if is_point else 0.0)
 
 
-def build_problem(spec: KpamSpec, frames: Mapping[str, np.ndarray] | None = None) -> KpamProblem:
-    """Compile `spec`, resolving each term's frame in `frames` (default: the shipped cell's fixture frames)."""
-    frames = fixture_frames() if frames is None else frames
+def build_problem(spec: KpamSpec, frames: Mapping[str, np.ndarray]) -> KpamProblem:
+    """Compile `spec`, resolving each term's frame in `frames` (name -> X_WF; the caller's scene, e.g.
+    `kpam_bt.world.layout.fixture_frames(layout)`)."""
     missing = sorted({t.frame for t in spec.terms if t.frame not in frames})
     if spec.approach is not None and spec.approach.frame not in frames:
         missing.append(spec.approach.frame)

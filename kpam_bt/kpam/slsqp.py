@@ -31,7 +31,6 @@ from kpam_bt.kpam.spec import (
     RelativePosition,
     Term,
 )
-from kpam_bt.world.layout import fixture_frames
 
 Evaluator = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (R, t) -> values
 Jacobian = Callable[["_Pose"], np.ndarray]  # pose -> d values / d x, (n, 6)
@@ -143,8 +142,7 @@ def _constraint_term(term: Term, p: Mapping[str, np.ndarray], frames
 
 
 def reference_problem(spec: KpamSpec, keypoints_W: Mapping[str, np.ndarray],
-                      frames: Mapping[str, np.ndarray] | None = None) -> ReferenceProblem:
-    frames = fixture_frames() if frames is None else frames
+                      frames: Mapping[str, np.ndarray]) -> ReferenceProblem:
     p = {name: np.asarray(keypoints_W[name], float) for name in spec.keypoints}
     costs = [_cost_term(term, p, frames) for term in spec.costs]
     equalities: list[tuple[Evaluator, Jacobian]] = []

@@ -905,9 +905,14 @@ def solve_kpam(
     initial_T: np.ndarray | None = None,
     settings: SolverSettings = DEFAULT_SETTINGS,
 ) -> KpamSolution:
-    """Solve a built problem, or build one from a spec (frames default to the shipped cell) and solve it.
+    """Solve a built problem, or build one from a spec against `frames` (required with a spec) and solve it.
 
     Build once with `build_problem` and call `solve_problem` to solve many keypoint sets fast.
     """
-    problem = problem_or_spec if isinstance(problem_or_spec, KpamProblem) else build_problem(problem_or_spec, frames)
+    if isinstance(problem_or_spec, KpamProblem):
+        problem = problem_or_spec
+    elif frames is None:
+        raise TypeError("solve_kpam: a spec needs the fixture frames it refers to (frames=...)")
+    else:
+        problem = build_problem(problem_or_spec, frames)
     return solve_problem(problem, keypoints_W, preference=preference, initial_T=initial_T, settings=settings)

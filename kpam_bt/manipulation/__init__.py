@@ -1,1 +1,1 @@
-"""Steppable manipulation primitives (pick, carry, place, release, retreat) and the scripted pick-and-place."""
+"""Steppable manipulation primitives (pick, carry, place, release, retreat), the held object and the planning scene's object."""

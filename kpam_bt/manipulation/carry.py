@@ -27,21 +27,14 @@ from kpam_bt.motion.ik import solve_ik
 from kpam_bt.motion.kinematics import TOOL_FRAME
 from kpam_bt.motion.path_check import ATTACHED, Allowance
 from kpam_bt.skills.codes import ErrorCode
-from kpam_bt.world.cell import Cell
-from kpam_bt.world.layout import FIXTURE_NAMES
 
 RELEASE_CLEARANCE_M = 0.02  # by default the fingers open this much wider than the held object on each side
 RELEASE_FORCE_N = 70.0  # per finger, the Panda hand's continuous force: a wall the pads pinched (or sank into) lets go
 RELEASE_SETTLE_S = 0.6  # after opening, the released object settles (a mug turning on its peg) before the retreat
 
 
-def _fixtures(cell: Cell) -> tuple[str, ...]:
-    return tuple(name for name in cell.bodies if name in FIXTURE_NAMES)
-
-
 def move_tool_to(
     toolbox: Toolbox,
-    cell: Cell,
     X_WT_goal: np.ndarray,
     *,
     held: HeldObject | None = None,
@@ -54,17 +47,16 @@ def move_tool_to(
         q = ik_or_raise(toolbox, X_WT_goal, "move", q_seed)
         if held is None:
             return free_motion(toolbox, q, "move")
-        return free_motion(toolbox, q, "move", attached=held.attached(), held_body=held.body)
+        return free_motion(toolbox, q, "move", attached=held.attached())
 
     stages = [("move", move)]
     if held is not None:
-        stages.append(("verify", lambda: check_held(toolbox, held.body, ErrorCode.GRASP_LOST)))
+        stages.append(("verify", lambda: check_held(toolbox, ErrorCode.GRASP_LOST)))
     return MotionSequence("move_tool_to", stages)
 
 
 def place_along(
     toolbox: Toolbox,
-    cell: Cell,
     X_WT_preplace: np.ndarray,
     X_WT_place: np.ndarray,
     *,
@@ -73,8 +65,8 @@ def place_along(
     max_offset_m: float = 0.01,
 ) -> MotionSequence:
     """The straight line from the pre-place pose (where the tool must be, within max_offset_m) to
-    the place pose; the held object may touch the target fixtures (default: every fixture of the cell)."""
-    fixtures = _fixtures(cell) if targets is None else tuple(targets)
+    the place pose; the held object may touch the target fixtures (default: every fixture of the known scene)."""
+    fixtures = toolbox.robot.scene.fixtures if targets is None else tuple(targets)
 
     def place():
         offset_m = float(np.linalg.norm(tool_pose_now(toolbox)[:3, 3] - X_WT_preplace[:3, 3]))
@@ -87,8 +79,6 @@ def place_along(
             "place",
             attached=held.attached(),
             allowances=touch,
-            allowed=fixtures,
-            held_body=held.body,
             ends_in_contact=True,
         )
 
@@ -115,9 +105,7 @@ def preplace_configuration(
     raise PlanningError(ErrorCode.UNREACHABLE, f"pre-place: {failure}")
 
 
-def release(
-    toolbox: Toolbox, cell: Cell, width_m: float | None = None, settle_s: float = RELEASE_SETTLE_S
-) -> MotionSequence:
+def release(toolbox: Toolbox, width_m: float | None = None, settle_s: float = RELEASE_SETTLE_S) -> MotionSequence:
     """Open the gripper to width_m (default: RELEASE_CLEARANCE_M wider than it holds now, each
     side), then let the released object settle for settle_s.
 
@@ -131,22 +119,18 @@ def release(
 
     return MotionSequence(
         "release",
-        (("open", open_hand), ("settle", lambda: Wait(cell.client, int(round(settle_s / cell.time_step_s))))),
+        (("open", open_hand), ("settle", lambda: Wait(toolbox.robot, int(round(settle_s / toolbox.robot.control_period_s))))),
     )
 
 
-def retreat(
-    toolbox: Toolbox, cell: Cell, direction_W: np.ndarray, distance_m: float, *, body: str = "object"
-) -> MotionSequence:
+def retreat(toolbox: Toolbox, direction_W: np.ndarray, distance_m: float, *, body: str = "object") -> MotionSequence:
     """A straight line of the tool distance_m along direction_W; the hand may brush the released `body`."""
 
     def back_off():
         X_WT_goal = tool_pose_now(toolbox)
         X_WT_goal[:3, 3] += distance_m * np.asarray(direction_W, float) / np.linalg.norm(direction_W)
         brush = Allowance(body, HAND_LINKS)
-        return line_motion(
-            toolbox, X_WT_goal, "retreat", allowances=(brush,), allowed=(body,), speed_fraction=toolbox.config.retreat_speed_fraction
-        )
+        return line_motion(toolbox, X_WT_goal, "retreat", allowances=(brush,), speed_fraction=toolbox.config.retreat_speed_fraction)
 
     return MotionSequence("retreat", (("retreat", back_off),))
 

@@ -5,9 +5,10 @@ Nothing here reads simulator ground truth. At grasp time the observed keypoints 
 
 - O, the observed object frame: world-aligned axes at the keypoints' centroid when it was seen,
   so X_TO = inv(X_WT) X_WO and the keypoints and cloud are stored in O;
-- the collision proxy: the convex hull of the cloud (extended down to the table plane the object
-  stood on, since a camera above never sees the underside), each vertex pushed `inflate_m` away
-  from the centroid, carried by the path checker's mirror in place of the cell body.
+- the collision proxy: the convex hull of the cloud and keypoints (kpam_bt.motion.obstacles.
+  perceived_hull_W: extended down to the table plane the object stood on, each vertex pushed
+  `inflate_m` away from the centroid), carried by the path checker in place of the planning
+  scene's obstacle of that name.
 
 When the keypoints are measured again with the object in the hand (re-perception), `moved`
 re-estimates X_TO from the rigid motion that takes the stored keypoints to the new ones, and the
@@ -20,11 +21,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from kpam_bt.errors import KpamBtError
 from kpam_bt.motion.kinematics import X_HT
+from kpam_bt.motion.obstacles import PerceivedHullError, perceived_hull_W
 from kpam_bt.motion.path_check import AttachedBody
 from kpam_bt.transforms import inv, make_X, transform_points
 
@@ -40,7 +41,7 @@ class HeldObject:
     X_TO: np.ndarray
     keypoints_O: dict[str, np.ndarray]
     hull_O: np.ndarray  # (N, 3) [m], convex
-    body: str = "object"  # the cell body the proxy stands in for in path checks, and the grasp check's body
+    body: str = "object"  # the planning-scene obstacle the proxy stands in for in path checks
 
     def keypoints_W(self, X_WT: np.ndarray) -> dict[str, np.ndarray]:
         """Where the keypoints are with the tool at X_WT, if the grasp holds."""
@@ -89,13 +90,10 @@ def held_object_from_points(
     keypoints = {name: np.asarray(p, dtype=float) for name, p in keypoints_W.items() if np.all(np.isfinite(p))}
     if len(points_W) < 10 or not keypoints:
         raise HeldObjectError(f"a held object needs a cloud and keypoints, got {len(points_W)} points, {len(keypoints)} keypoints")
-    cloud_W = np.vstack([points_W, np.array(list(keypoints.values()))])
-    if support_z_m is not None:
-        cloud_W = np.vstack([cloud_W, np.column_stack([cloud_W[:, :2], np.full(len(cloud_W), support_z_m)])])
-    hull_W = cloud_W[ConvexHull(cloud_W).vertices]
-    centroid_W = hull_W.mean(axis=0)
-    outward = hull_W - centroid_W
-    hull_W = hull_W + inflate_m * outward / np.maximum(np.linalg.norm(outward, axis=1, keepdims=True), 1e-9)
+    try:
+        hull_W = perceived_hull_W(points_W, support_z_m, inflate_m, np.array(list(keypoints.values())))
+    except PerceivedHullError as error:
+        raise HeldObjectError(f"the held object's proxy: {error}") from error
     X_WO = make_X(p=np.mean(list(keypoints.values()), axis=0))
     X_OW = inv(X_WO)
     return HeldObject(

@@ -1,20 +1,20 @@
 """Picking an object with a planned grasp: open, reach the pregrasp, approach, close, lift, verify.
 
-    pick = pick(toolbox, cell, grasp)          # a MotionSequence; advance it tick by tick
+    pick = pick(toolbox, grasp)                # a MotionSequence; advance it tick by tick
     run_to_end(pick, max_steps_total=5000)     # or, in a script, to the end
 
 The stages (named as in failure reasons): ``open`` to grasp.opening_m; ``pregrasp``, a
 collision-free motion to the pregrasp pose (fingers open, the object an obstacle); ``approach``,
 the straight line to the grasp, the fingers allowed near the object only over the last
-`touch_from_fraction` of it; ``close`` with the toolbox's grip force; ``lift`` straight up (half as high where the arm
-cannot follow the full line); and
+`touch_from_fraction` of it; ``close`` with the toolbox's grip force; ``lift`` straight up (each of
+`lift_fallback_fractions` of the height in turn where the arm cannot follow the full line); and
 ``verify``: the grasp check (finger opening and contacts), FAILED with GRASP_FAILED when the
 object is not held.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -34,21 +34,20 @@ from kpam_bt.motion.ik import solve_ik
 from kpam_bt.motion.kinematics import TOOL_FRAME
 from kpam_bt.motion.path_check import Allowance
 from kpam_bt.skills.codes import ErrorCode
-from kpam_bt.world.cell import Cell
 
 HAND_LINKS = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
 
 
 def pick(
     toolbox: Toolbox,
-    cell: Cell,
     grasp: Grasp,
     *,
     lift_m: float = 0.10,
+    lift_fallback_fractions: Sequence[float] = (0.5,),
     body: str = "object",
     touch_from_fraction: float = 0.4,
 ) -> MotionSequence:
-    """The pick of cell body `body` with `grasp` (X_WG is the tool pose T at the grasp)."""
+    """The pick of the planning scene's obstacle `body` (the perceived object) with `grasp` (X_WG is the tool pose T at the grasp)."""
 
     def to_pregrasp():
         q = ik_or_raise(toolbox, grasp.X_WGpregrasp, "pregrasp")
@@ -62,18 +61,17 @@ def pick(
             "approach",
             finger_width_m=grasp.opening_m,
             allowances=(touch,),
-            allowed=(body,),
             ends_in_contact=True,
         )
 
     def lift():
         # The object rises with the hand; until it is verified held it may still rest on the table.
-        # Where the arm cannot follow the full line (a joint limit on the way), half of it will do.
-        for height_m in (lift_m, lift_m / 2):
+        # Where the arm cannot follow the full line (a joint limit on the way), a part of it will do.
+        for height_m in (lift_m, *(f * lift_m for f in lift_fallback_fractions)):
             X_WT_up = tool_pose_now(toolbox)
             X_WT_up[2, 3] += height_m
             try:
-                return line_motion(toolbox, X_WT_up, "lift", allowances=(Allowance(body),), allowed=(body, "table"))
+                return line_motion(toolbox, X_WT_up, "lift", allowances=(Allowance(body), Allowance("table")))
             except PlanningError as error:
                 failure = error
         raise failure
@@ -86,7 +84,7 @@ def pick(
             ("approach", approach),
             ("close", lambda: close_gripper(toolbox)),
             ("lift", lift),
-            ("verify", lambda: check_held(toolbox, body, ErrorCode.GRASP_FAILED)),
+            ("verify", lambda: check_held(toolbox, ErrorCode.GRASP_FAILED)),
         ),
     )
 

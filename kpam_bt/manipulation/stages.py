@@ -26,32 +26,37 @@ from kpam_bt.skills.codes import ErrorCode
 
 def tool_pose_now(toolbox: Toolbox) -> np.ndarray:
     """X_WT of the arm's configuration now, by the same kinematics the planners use."""
-    return toolbox.panda.fk(toolbox.cell.robot.q(), TOOL_FRAME)
+    return toolbox.panda.fk(toolbox.robot.joint_positions(), TOOL_FRAME)
 
 
 def ik_or_raise(toolbox: Toolbox, X_WT: np.ndarray, what: str, q_seed: np.ndarray | None = None) -> np.ndarray:
     """Arm angles putting the tool at X_WT (nearest the seed, default: now), or PlanningError UNREACHABLE."""
-    seed = toolbox.cell.robot.q() if q_seed is None else q_seed
+    seed = toolbox.robot.joint_positions() if q_seed is None else q_seed
     result = solve_ik(X_WT, frame=TOOL_FRAME, q_seed=seed, config=toolbox.config.ik)
     if not result.success:
         raise PlanningError(ErrorCode.UNREACHABLE, f"{what}: no IK solution for the tool at {np.round(X_WT[:3, 3], 3).tolist()}")
     return result.q
 
 
+def expected_contact(allowances: Sequence[Allowance]) -> tuple[float, float] | None:
+    """The part of a motion (fractions of its length) where the plan expects contact: where its
+    path check tolerates any; the execution's collision detector does not fire there."""
+    if not allowances:
+        return None
+    return min(a.from_fraction for a in allowances), max(a.until_fraction for a in allowances)
+
+
 def _execution(
-    toolbox: Toolbox, trajectory, allowed: Sequence[str], held_body: str | None, ends_in_contact: bool = False
+    toolbox: Toolbox, trajectory, allowances: Sequence[Allowance], holding: bool, ends_in_contact: bool = False
 ) -> ExecutionMotion:
-    cell = toolbox.cell
-    held_id = cell.bodies[held_body] if held_body is not None else None
     execution = TrajectoryExecution(
-        cell.robot,
+        toolbox.robot,
         trajectory,
         toolbox.config.contact_execution if ends_in_contact else toolbox.config.execution,
-        allowed_contact_bodies=tuple(cell.bodies[name] for name in allowed),
-        held_body=held_id,
-        body_names=cell.bodies,
+        expected_contact=expected_contact(allowances),
+        holding=holding,
     )
-    return ExecutionMotion(execution, (toolbox.gripper, held_id) if held_id is not None else None, ends_in_contact)
+    return ExecutionMotion(execution, toolbox.gripper if holding else None, ends_in_contact)
 
 
 def free_motion(
@@ -62,13 +67,12 @@ def free_motion(
     finger_width_m: float | None = None,
     attached: AttachedBody | None = None,
     allowances: Sequence[Allowance] = (),
-    allowed: Sequence[str] = (),
-    held_body: str | None = None,
 ) -> Motion:
-    """A checked collision-free joint motion to q_goal (direct, lift-move-descend or RRT-Connect)."""
+    """A checked collision-free joint motion to q_goal (direct, lift-move-descend or RRT-Connect);
+    with `attached`, the hand holds that object and the motion watches the grasp."""
     try:
         plan = plan_motion(
-            toolbox.cell.robot.q(),
+            toolbox.robot.joint_positions(),
             q_goal,
             toolbox.checker,
             toolbox.limits,
@@ -80,7 +84,7 @@ def free_motion(
         )
     except NoPathFound as error:
         raise PlanningError(ErrorCode.COLLISION, f"{what}: {error}") from error
-    return _execution(toolbox, plan.trajectory, allowed, held_body)
+    return _execution(toolbox, plan.trajectory, allowances, attached is not None)
 
 
 def line_motion(
@@ -91,15 +95,13 @@ def line_motion(
     finger_width_m: float | None = None,
     attached: AttachedBody | None = None,
     allowances: Sequence[Allowance] = (),
-    allowed: Sequence[str] = (),
-    held_body: str | None = None,
     ends_in_contact: bool = False,
     speed_fraction: float | None = None,
 ) -> Motion:
     """A checked straight line of the tool from where it is now to X_WT_goal (`ends_in_contact`:
     the arm may stop a little short, against what it touches, see ToolboxConfig.contact_execution;
-    speed_fraction defaults to ToolboxConfig.line_speed_fraction)."""
-    q_start = toolbox.cell.robot.q()
+    speed_fraction defaults to ToolboxConfig.line_speed_fraction); with `attached`, the hand holds that object."""
+    q_start = toolbox.robot.joint_positions()
     try:
         path = plan_cartesian_line(tool_pose_now(toolbox), X_WT_goal, q_start, TOOL_FRAME, toolbox.config.planner.cartesian)
     except CartesianPathError as error:
@@ -110,7 +112,7 @@ def line_motion(
     result = toolbox.checker.check(executed, finger_width_m, allowances, attached)
     if not result.collision_free:
         raise PlanningError(ErrorCode.COLLISION, f"{what}: {result.describe()}")
-    return _execution(toolbox, trajectory, allowed, held_body, ends_in_contact)
+    return _execution(toolbox, trajectory, allowances, attached is not None, ends_in_contact)
 
 
 def open_gripper(toolbox: Toolbox, width_m: float, force_N: float | None = None) -> Motion:
@@ -121,12 +123,12 @@ def close_gripper(toolbox: Toolbox) -> Motion:
     return GripperMotion(toolbox.gripper, lambda gripper: gripper.close(toolbox.config.grip_force_N))
 
 
-def check_held(toolbox: Toolbox, body: str, code: ErrorCode) -> Motion:
-    """DONE if the gripper holds the cell body now, else FAILED with `code` (GRASP_FAILED, GRASP_LOST)."""
-    body_id = toolbox.cell.bodies[body]
+def check_held(toolbox: Toolbox, code: ErrorCode) -> Motion:
+    """DONE if the gripper holds something now (fingers stopped short and pressing), else FAILED with
+    `code` (GRASP_FAILED, GRASP_LOST)."""
 
     def test() -> str | None:
-        check = toolbox.gripper.grasp_check(body_id)
+        check = toolbox.gripper.grasp_check()
         return None if check.held else f"not held: {check.reason}"
 
     return Check(code, test)

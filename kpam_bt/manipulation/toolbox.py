@@ -1,8 +1,9 @@
-"""What every motion primitive of one cell shares: models, checker, limits and configs, built once.
+"""What every motion primitive of one robot shares: models, checker, limits and configs, built once.
 
-Build the toolbox after the object is in the cell (`Toolbox.for_cell(cell)`): the path checker
-copies the cell's collision geometry when it is made. Close it (or use it as a context manager)
-to disconnect the checker's mirror client.
+Everything here acts through the robot interface (kpam_bt/robot_interface.py): the path checker
+knows the static scene the robot was told about and what perception adds to it (its planning
+scene, `checker.set_obstacle`), never the simulator's bodies. Close the toolbox (or use it as a
+context manager) to disconnect the checker's mirror client.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from kpam_bt.motion.kinematics import PandaModel, panda_model
 from kpam_bt.motion.path_check import PathCheckConfig, PathChecker
 from kpam_bt.motion.planner import PlannerConfig
 from kpam_bt.motion.trajectory import JointSpeedLimits, panda_speed_limits
-from kpam_bt.world.cell import Cell
+from kpam_bt.robot_interface import RobotInterface
 
 
 @dataclass(frozen=True)
@@ -42,21 +43,16 @@ class ToolboxConfig:
 
 
 class Toolbox:
-    """The shared resources of the primitives acting on one cell."""
+    """The shared resources of the primitives acting on one robot."""
 
-    def __init__(self, cell: Cell, config: ToolboxConfig = ToolboxConfig()):
-        self.cell = cell
+    def __init__(self, robot: RobotInterface, config: ToolboxConfig = ToolboxConfig()):
+        self.robot = robot
         self.config = config
         self.panda: PandaModel = panda_model()
-        self.checker = PathChecker(cell.robot, cell.bodies, config.path_check)
+        self.checker = PathChecker(robot, config.path_check)
         self.limits: JointSpeedLimits = panda_speed_limits()
-        self.gripper = Gripper(cell.robot, config.gripper)
+        self.gripper = Gripper(robot, config.gripper)
         self.rng = np.random.default_rng(config.seed)
-
-    @classmethod
-    def for_cell(cls, cell: Cell, config: ToolboxConfig = ToolboxConfig()) -> Toolbox:
-        """The toolbox of a cell that already holds its object."""
-        return cls(cell, config)
 
     def close(self) -> None:
         self.checker.close()

@@ -13,7 +13,7 @@ from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.grasp import ExecutedGrasp
 from kpam_bt.skills.motion_skill import MotionSkill
 from kpam_bt.skills.solve_kpam import KPAM_SOLUTION_DOC
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 
 def preplace_pose(problem: Any, X_WT_place: np.ndarray) -> np.ndarray:
@@ -38,7 +38,7 @@ class PlaceSkill(MotionSkill):
         from kpam_bt.world.layout import fixture_frames
 
         super().setup(**kwargs)
-        self.problem = build_problem(self.resources.require("task", self.name).kpam, fixture_frames(self.cell.layout))
+        self.problem = build_problem(self.resources.require("task", self.name).kpam, fixture_frames(self.robot.scene.layout))
 
     def retry(self, failure: Any) -> Any:
         if self.motion.steps_taken == 0 and failure.code is ErrorCode.COLLISION:
@@ -50,7 +50,9 @@ class Approach(PlaceSkill):
     """Move the held object to the pre-place pose, the proxy of the object carried in the path check.
 
     The place pose is ``X_WT_goal = T_action X_WT_grasp`` (the object moves rigidly with the hand);
-    the pre-place pose is that moved by the spec's approach offset (T_approach).
+    the pre-place pose is that moved by the spec's approach offset (T_approach). The arm goes to an
+    IK solution there from which it can follow the place line (kpam_bt.manipulation.carry.
+    preplace_configuration, seeded at home, then where the arm is).
     """
 
     INPUT_PORTS = {
@@ -61,7 +63,9 @@ class Approach(PlaceSkill):
     errors = frozenset({ErrorCode.UNREACHABLE, ErrorCode.GRASP_LOST, ErrorCode.COLLISION, ErrorCode.TIMEOUT})
 
     def start(self) -> Any:
-        from kpam_bt.manipulation.carry import move_tool_to
+        from kpam_bt.manipulation.carry import move_tool_to, preplace_configuration
+        from kpam_bt.manipulation.motion import PlanningError
+        from kpam_bt.world.robot import HOME_Q
 
         grasp = self.get_input(keys.GRASP)
         self.X_WT_place = grasp.X_WT_goal(self.get_input(keys.ACTION).T_action)
@@ -70,7 +74,12 @@ class Approach(PlaceSkill):
         if recorder is not None:
             recorder.log_pose("approach", X_WT_preplace)
             recorder.log_pose("place", self.X_WT_place)
-        return move_tool_to(self.toolbox, self.cell, X_WT_preplace, held=grasp.held)
+        seeds = (np.array(HOME_Q), self.robot.joint_positions())
+        try:
+            q_preplace = preplace_configuration(self.toolbox, X_WT_preplace, self.X_WT_place, seeds)
+        except PlanningError as error:
+            return self.fail(ErrorCode.UNREACHABLE, str(error))
+        return move_tool_to(self.toolbox, X_WT_preplace, held=grasp.held, q_seed=q_preplace)
 
     def done(self) -> Status:
         self._set_output(keys.PLACE_POSE, self.X_WT_place)

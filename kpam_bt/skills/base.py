@@ -4,10 +4,10 @@ Lifecycle (py_trees', followed by every skill):
 
 - ``__init__`` only stores the config and wires the ports: no simulator, no models, so a tree
   can be built and drawn offline (``kpam-bt show``).
-- ``setup(resources=Resources(...))`` receives what the run needs (the cell, models, the
+- ``setup(resources=Resources(...))`` receives what the run needs (the robot interface, models, the
   recorder, the task); the executive calls it once on every node before the first tick.
 - ``initialise()`` runs whenever the skill is ticked while not RUNNING (a new attempt).
-- ``update()`` never blocks: a motion advances the cell a bounded number of steps per tick and
+- ``update()`` never blocks: a motion advances the robot a bounded number of control steps per tick and
   returns RUNNING.
 - ``terminate(new_status)`` cleans up; ``new_status`` is INVALID when the skill was pre-empted.
 
@@ -17,7 +17,7 @@ required=..., description=..., default_value=...)}``; every port needs a descrip
 instance's blackboard client has exactly those keys (READ for inputs, WRITE for outputs) and a
 skill reads with ``self.get_input(port)`` and writes with ``self._set_output(port, value)``,
 both type-checked; an undeclared port is a KeyError. A port's blackboard key is its name (the
-data-flow keys are in `kpam_bt.trees.dataflow`) unless the tree remaps it for that instance
+data-flow keys are in `kpam_bt.skills.dataflow`) unless the tree remaps it for that instance
 (``remap={"keypoints": "keypoints_fused"}``). A skill that updates a value declares it as an
 output only and reads the current value with ``self.get_last_output(port)``.
 
@@ -47,7 +47,7 @@ class SkillContractError(KpamBtError):
 
 
 class MissingResourceError(SkillContractError):
-    """A skill needs a resource (e.g. the cell) that the executive was not given."""
+    """A skill needs a resource (e.g. the robot) that the executive was not given."""
 
 
 ERROR_KEY = "error"
@@ -61,11 +61,12 @@ ERROR_PORT = PortInformation(ErrorReport, description="the last failure: its cod
 class Resources:
     """What a run hands to every skill's ``setup(resources=...)``; a field is None when the run has none.
 
-    `extras` carries anything else a plugin skill needs, by name.
+    `robot` is the robot interface (kpam_bt/robot_interface.py), the skills' only way to the world;
+    no field holds the simulator. `extras` carries anything else a plugin skill needs, by name.
     """
 
     task: Any = None
-    cell: Any = None
+    robot: Any = None
     models: Any = None
     recorder: Any = None
     extras: Mapping[str, Any] = field(default_factory=dict)

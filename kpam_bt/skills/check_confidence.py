@@ -10,7 +10,7 @@ from py_trees.ports import PortInformation
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 
 def needed_keypoints(task) -> tuple[str, ...]:

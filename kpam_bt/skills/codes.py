@@ -3,7 +3,8 @@
 A skill that fails calls ``Skill.fail(code, message)``, which writes an `ErrorReport` to the
 shared ``error`` blackboard key and returns FAILURE. A recovery branch runs only when the last
 report's code is one it can help with (Nav2's ``WouldAPlannerRecoveryHelp error_code=...``);
-the executive reports the last one as the run's ``failure_reason``.
+the executive reports the last one as the run's ``failure_reason``. Every recovery that fires,
+a tree's branch or a skill's own fallback, is appended to ``recoveries`` as a `RecoveryRecord`.
 """
 
 from __future__ import annotations
@@ -50,3 +51,21 @@ class ErrorReport:
 
     def __str__(self) -> str:
         return f"{self.code.name} from {self.skill}: {self.message}"
+
+
+RECOVERIES_KEY = "recoveries"
+"""Blackboard key of the tuple of `RecoveryRecord`s fired so far in a run (the run result reports it)."""
+
+
+@dataclass(frozen=True)
+class RecoveryRecord:
+    """One recovery that fired: its name and the error that triggered it."""
+
+    name: str
+    code: ErrorCode
+    skill: str
+    message: str
+
+    def as_dict(self) -> dict[str, str]:
+        """One entry of the run JSON's ``recoveries`` list."""
+        return {"name": self.name, "code": self.code.name, "skill": self.skill, "message": self.message}

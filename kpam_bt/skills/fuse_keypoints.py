@@ -10,7 +10,7 @@ from py_trees.ports import NoDataAvailable, PortInformation
 from kpam_bt.perception.fusion import CONFIDENCE_FLOOR, COVARIANCE_FLOOR_M
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 
 class FuseKeypoints(Skill):

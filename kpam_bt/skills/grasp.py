@@ -13,7 +13,7 @@ from kpam_bt.motion.grasp import Grasp as GraspCandidate
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.motion_skill import MotionSkill
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 if TYPE_CHECKING:
     from kpam_bt.manipulation.held import HeldObject
@@ -49,6 +49,7 @@ class Grasp(MotionSkill):
     @dataclass(frozen=True)
     class Config(MotionSkill.Config):
         lift_m: float = 0.10  # straight up after closing
+        lift_fallback_fractions: tuple[float, ...] = (0.5,)  # of lift_m, tried in turn where the arm cannot follow the full lift
 
     INPUT_PORTS = {
         keys.GRASP_CANDIDATES: PortInformation(tuple, description="grasp candidates, best first"),
@@ -74,7 +75,7 @@ class Grasp(MotionSkill):
             recorder.log_pose("grasp", self.candidate.X_WG)
             recorder.log_pose("pregrasp", self.candidate.X_WGpregrasp)
         self.feedback_message = f"candidate {self.index}: {self.candidate.kind}"
-        return pick(self.toolbox, self.cell, self.candidate, lift_m=self.config.lift_m)
+        return pick(self.toolbox, self.candidate, lift_m=self.config.lift_m, lift_fallback_fractions=self.config.lift_fallback_fractions)
 
     def done(self) -> Status:
         from kpam_bt.manipulation.held import held_object_from_points

@@ -1,10 +1,11 @@
-"""The base of every skill that moves the cell: a `Motion` advanced a bounded number of steps per tick.
+"""The base of every skill that moves the robot: a `Motion` advanced a bounded number of steps per tick.
 
 A motion skill plans its motion on the first tick of an attempt (`start`), then each tick
 advances it at most ``steps_per_tick`` simulation steps and returns RUNNING; when it is done,
 `done` writes the skill's outputs. A motion that fails is the skill's typed failure (its
 `ErrorCode` and reason), unless `retry` hands over another motion (the next viewpoint, another
-hand yaw). More than ``max_steps`` steps fail with TIMEOUT. Pre-emption (``terminate(INVALID)``)
+hand yaw, a shorter retreat line): such a fallback inside the skill is a recovery too, appended to
+the run's ``recoveries`` (``<skill>: fallback``, the failure that caused it). More than ``max_steps`` steps fail with TIMEOUT. Pre-emption (``terminate(INVALID)``)
 stops the motion where it is.
 
 When the run records, the tool's path during the motion is logged at ``world/plan/<skill>``.
@@ -19,8 +20,10 @@ from typing import Any
 import numpy as np
 from py_trees.common import Status
 
+from py_trees.ports import NoDataAvailable, PortInformation
+
 from kpam_bt.skills.base import Skill
-from kpam_bt.skills.codes import ErrorCode
+from kpam_bt.skills.codes import RECOVERIES_KEY, ErrorCode, RecoveryRecord
 
 
 def entity_name(name: str) -> str:
@@ -31,6 +34,12 @@ def entity_name(name: str) -> str:
 class MotionSkill(Skill):
     """Base class: subclasses implement `start` and may override `done` and `retry`."""
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        if RECOVERIES_KEY not in cls.OUTPUT_PORTS:
+            port = PortInformation(tuple, description="the RecoveryRecords fired so far, with this skill's own fallbacks appended")
+            cls.OUTPUT_PORTS = {**cls.OUTPUT_PORTS, RECOVERIES_KEY: port}
+        super().__init_subclass__(**kwargs)
+
     @dataclass(frozen=True)
     class Config:
         steps_per_tick: int = 24  # simulation steps per tick (0.1 s at 240 Hz)
@@ -38,7 +47,7 @@ class MotionSkill(Skill):
 
     def setup(self, **kwargs: Any) -> None:
         super().setup(**kwargs)
-        self.cell = self.resources.require("cell", self.name)
+        self.robot = self.resources.require("robot", self.name)
         self.toolbox = self.resources.require("toolbox", self.name)
         self.task = self.resources.task
         self.motion = None
@@ -69,10 +78,7 @@ class MotionSkill(Skill):
                 return started
             self.motion = started
         while True:
-            before = self.motion.steps_taken
             status = self.motion.advance(self.config.steps_per_tick)
-            # kpam_bt.motion steps pybullet itself; keep the cell's clock (captures, recordings) in step.
-            self.cell.steps += self.motion.steps_taken - before
             if self.resources.recorder is not None:
                 self._path_W.append(self._tool_W())
             if status.state is not MotionState.FAILED:
@@ -84,6 +90,7 @@ class MotionSkill(Skill):
             if isinstance(replacement, Status):
                 self._record_path()
                 return replacement
+            self._record_fallback(status)
             self.motion = replacement
         if status.state is MotionState.RUNNING:
             if self.motion.steps_taken >= self.config.max_steps:
@@ -101,6 +108,16 @@ class MotionSkill(Skill):
             self.motion.stop()
             self._record_path()
         self.motion = None
+
+    def _record_fallback(self, failure: Any) -> None:
+        """Append this skill's fallback (another motion after `failure`) to the run's recoveries."""
+        try:
+            fired = self.get_last_output(RECOVERIES_KEY)
+        except NoDataAvailable:
+            fired = ()
+        code = failure.code or ErrorCode.UNREACHABLE
+        record = RecoveryRecord(f"{self.name}: fallback", code, self.name, failure.reason or code.name)
+        self._set_output(RECOVERIES_KEY, (*fired, record))
 
     def _tool_W(self) -> np.ndarray:
         from kpam_bt.manipulation.stages import tool_pose_now

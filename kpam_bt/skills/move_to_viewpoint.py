@@ -11,7 +11,7 @@ from py_trees.ports import NoDataAvailable, PortInformation
 
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.motion_skill import MotionSkill
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 
 class MoveToViewpoint(MotionSkill):
@@ -44,7 +44,7 @@ class MoveToViewpoint(MotionSkill):
             return default
 
     def start(self) -> Any:
-        from kpam_bt.motion.kinematics import X_HT
+        from kpam_bt.motion.kinematics import HAND_FRAME, X_HT
         from kpam_bt.perception.viewpoints import viewpoints_around
         from kpam_bt.transforms import inv
 
@@ -58,10 +58,9 @@ class MoveToViewpoint(MotionSkill):
         if len(points_W):
             target_W = points_W.mean(axis=0)
         else:
-            target_W = np.array([*self.cell.layout.object_start.center_xy, self.config.expected_height_m])
+            target_W = np.array([*self.robot.scene.layout.object_start.center_xy, self.config.expected_height_m])
         seen_X_WC = [view.X_WC for view in self._optional(keys.KEYPOINT_VIEWS, ()) if view.X_WC is not None]
-        camera = self.cell.cameras[self.config.camera]
-        X_HC = inv(self.cell.robot.X_WHand()) @ camera.X_WC()
+        X_HC = inv(self.toolbox.panda.fk(self.robot.joint_positions(), HAND_FRAME)) @ self.robot.camera_pose(self.config.camera)
         self.views = iter(viewpoints_around(target_W, X_HC, seen_X_WC))
         self.X_HT = X_HT
         self.failures: list[str] = []
@@ -71,7 +70,7 @@ class MoveToViewpoint(MotionSkill):
         from kpam_bt.manipulation.carry import move_tool_to
         from kpam_bt.manipulation.pick import reachable
 
-        has_ik = reachable(self.toolbox, self.cell.robot.q())
+        has_ik = reachable(self.toolbox, self.robot.joint_positions())
         view = next((view for view in self.views if has_ik(view.X_WH @ self.X_HT)), None)
         if view is None or len(self.failures) >= self.config.max_plans:
             reasons = "; ".join(self.failures[-2:]) or "none has an IK solution"
@@ -80,7 +79,7 @@ class MoveToViewpoint(MotionSkill):
         recorder = self.resources.recorder
         if recorder is not None:
             recorder.log_pose("viewpoint", view.X_WC)
-        return move_tool_to(self.toolbox, self.cell, view.X_WH @ self.X_HT)
+        return move_tool_to(self.toolbox, view.X_WH @ self.X_HT)
 
     def retry(self, failure: Any) -> Any:
         if self.motion.steps_taken > 0 or failure.code not in (ErrorCode.UNREACHABLE, ErrorCode.COLLISION):

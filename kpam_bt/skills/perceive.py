@@ -11,7 +11,7 @@ from py_trees.ports import NoDataAvailable, PortInformation
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 
 class Perceive(Skill):
@@ -20,7 +20,8 @@ class Perceive(Skill):
     The object is searched for near the start area (``layout.object_start``, `expected_height_m`
     above the table). The first view of a perception round (the tree forgets ``object_points``
     when a pick attempt starts) writes its segmented points to ``object_points``, the cloud the
-    grasp planner works on; later views add keypoint evidence only. (Merging the clouds of the
+    grasp planner works on, and puts the object into the planning scene there (its hull, standing
+    on the table: kpam_bt.manipulation.scene.see_object); later views add keypoint evidence only. (Merging the clouds of the
     oblique recovery views misled the grasp planner: on mug_on_shelf seeds 0 and 3 the fingers
     wedged on the wall and would not let go.) Segmenter and detector are the run's perception stage's
     (kpam_bt.skills.perception_stage: ``learned`` by default; ``oracle`` reads ground truth) unless named.
@@ -28,7 +29,7 @@ class Perceive(Skill):
 
     @dataclass(frozen=True)
     class Config:
-        camera: str = "wrist"  # the cell camera to capture
+        camera: str = "wrist"  # the robot camera to capture
         segmenter: str = "stage"  # 'stage' (the run's perception stage's), or learned | geometric (the fallback)
         detector: str = "stage"  # 'stage' (the run's perception stage's), or network | oracle (reads ground truth)
         expected_height_m: float = 0.05  # the object's expected centroid height above the start area
@@ -47,10 +48,11 @@ class Perceive(Skill):
         from kpam_bt.skills.perception_stage import Perception
 
         super().setup(**kwargs)
-        self.cell = self.resources.require("cell", self.name)
+        self.robot = self.resources.require("robot", self.name)
+        self.toolbox = self.resources.require("toolbox", self.name)
         self.task = self.resources.require("task", self.name)
         self.perception = Perception.for_skill(self.config.segmenter, self.config.detector, self.resources, self.name)
-        start = self.cell.layout.object_start
+        start = self.robot.scene.layout.object_start
         self.expected_W = np.array([*start.center_xy, self.config.expected_height_m])
         self.views = 0
 
@@ -59,7 +61,7 @@ class Perceive(Skill):
         from kpam_bt.skills.perception_stage import record_look
 
         try:
-            view = self.perception.look(self.cell, self.config.camera, self.expected_W, self.task.scene.fixtures)
+            view = self.perception.look(self.robot, self.config.camera, self.expected_W, self.task.scene.fixtures)
         except ObjectNotFoundError as error:
             return self.fail(ErrorCode.NO_OBJECT, str(error))
         self.views += 1
@@ -68,7 +70,10 @@ class Perceive(Skill):
         try:
             self.get_last_output(keys.OBJECT_POINTS)
         except NoDataAvailable:
+            from kpam_bt.manipulation.scene import see_object
+
             self._set_output(keys.OBJECT_POINTS, view.points_W)
+            see_object(self.toolbox, view.points_W, view.keypoints.as_dict())
         confidences = ", ".join(f"{name} {c:.2f}" for name, c in view.keypoints.confidence_of().items())
         self.feedback_message = f"view {self.views}: {len(view.points_W)} points; {confidences}"
         return Status.SUCCESS

@@ -20,9 +20,9 @@ fixture, or inside a box around each of its links' collision pieces posed by the
 own geometry, not ground truth about the object).
 
 The tree never reads ground truth outside the oracle stage. To score perception after a run, the
-skills that act on keypoints append a `PerceivedKeypoints` to the ``perception_log`` output, and
-`Perception.look` tells ``Resources.extras[ON_CAPTURE]`` (the runner's, when given) of every
-capture; nothing flows back from it into the tree.
+skills that act on keypoints append a `PerceivedKeypoints` to the ``perception_log`` output (the
+runner learns of every capture from the simulator's side of the robot interface, `SimRobot`'s
+``on_capture``; nothing flows back into the tree).
 """
 
 from __future__ import annotations
@@ -38,16 +38,13 @@ from py_trees.ports import NoDataAvailable
 from kpam_bt.errors import UserInputError, choices
 from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import MissingResourceError, Resources, Skill
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 ORACLE_GROUND_TRUTH = "oracle_ground_truth_keypoints_W"
 """``Resources.extras`` key of the oracle's ground truth: a callable returning name -> p_W (3,) [m] now."""
 
 PERCEPTION_STAGE = "perception"
 """``Resources.extras`` key of the run's perception stage name (absent: DEFAULT_STAGE)."""
-
-ON_CAPTURE = "on_capture"
-"""``Resources.extras`` key of a callable(observation) -> None told of every capture a look makes (optional)."""
 
 STAGE_CONFIG = "stage"
 """The value of a skill's ``segmenter`` / ``detector`` config field that means: the run's stage's own."""
@@ -188,11 +185,6 @@ def make_detector(name: str, resources: Resources, skill: str, seed: int = 0) ->
     return OracleKeypointDetector(ground_truth, OracleDetectorConfig.for_category(category, seed=seed))
 
 
-def robot_parts(cell: Any) -> list:
-    """Boxes the robot occupies now, posed by its joint state (kpam_bt.world.robot.Robot.collision_boxes)."""
-    return cell.robot.collision_boxes()
-
-
 @dataclass(frozen=True, eq=False)
 class Look:
     """One view: the observation, the object's mask and segmented points (N, 3) [m], the detected keypoints, and
@@ -207,11 +199,10 @@ class Look:
 
 @dataclass(frozen=True)
 class Perception:
-    """One skill's perception: its segmenter and detector, and the run's capture callback (None without one)."""
+    """One skill's perception: its segmenter and detector."""
 
     segmenter: Segmenter
     detector: KeypointDetector
-    on_capture: Callable[[Any], None] | None = None
 
     @classmethod
     def for_skill(cls, segmenter: str, detector: str, resources: Resources, skill: str) -> Perception:
@@ -219,18 +210,15 @@ class Perception:
         return cls(
             make_segmenter(segmenter, resources, skill),
             make_detector(detector, resources, skill, resources.extras.get("seed", 0)),
-            resources.extras.get(ON_CAPTURE),
         )
 
-    def look(self, cell: Any, camera: str, expected_W: np.ndarray, fixtures: Sequence[str]) -> Look:
-        """Capture `camera`, segment the object near `expected_W` (robot removed), detect its keypoints.
+    def look(self, robot: Any, camera: str, expected_W: np.ndarray, fixtures: Sequence[str]) -> Look:
+        """Capture `camera` of the robot interface, segment the object near `expected_W` (robot removed), detect its keypoints.
 
         Raises `kpam_bt.perception.segmentation.ObjectNotFoundError` when the view misses the object.
         """
-        observation = cell.capture(camera)
-        if self.on_capture is not None:
-            self.on_capture(observation)
-        segmentation = self.segmenter.segment(observation, expected_W, cell.layout, fixtures, robot_parts(cell))
+        observation = robot.capture(camera)
+        segmentation = self.segmenter.segment(observation, expected_W, robot.scene.layout, fixtures, robot.link_boxes())
         keypoints = self.detector.detect(observation, segmentation.mask)
         diagnostics = getattr(self.detector, "last_diagnostics", None)
         return Look(observation, segmentation.mask, segmentation.points_W, keypoints, diagnostics)
@@ -257,13 +245,13 @@ def perception_log_with(
     skill: Skill, moment: str, keypoints_W: Mapping[str, np.ndarray], confidence: Mapping[str, float]
 ) -> tuple[PerceivedKeypoints, ...]:
     """The skill's ``perception_log`` output so far with what it acts on now appended (the skill writes it back)."""
-    cell = skill.resources.cell
+    robot = skill.resources.robot
     record = PerceivedKeypoints(
         moment,
         skill.name,
         {name: np.array(p_W, float) for name, p_W in keypoints_W.items()},
         dict(confidence),
-        float(cell.sim_time_s) if cell is not None else 0.0,
+        float(robot.time_s()) if robot is not None else 0.0,
     )
     try:
         logged = skill.get_last_output(keys.PERCEPTION_LOG)

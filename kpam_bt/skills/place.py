@@ -10,7 +10,7 @@ from py_trees.ports import PortInformation
 from kpam_bt.skills.approach import PlaceSkill, preplace_pose
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.grasp import ExecutedGrasp
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 
 class Place(PlaceSkill):
@@ -27,4 +27,4 @@ class Place(PlaceSkill):
 
         X_WT_place = self.get_input(keys.PLACE_POSE)
         held = self.get_input(keys.GRASP).held
-        return place_along(self.toolbox, self.cell, preplace_pose(self.problem, X_WT_place), X_WT_place, held=held)
+        return place_along(self.toolbox, preplace_pose(self.problem, X_WT_place), X_WT_place, held=held)

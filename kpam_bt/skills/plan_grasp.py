@@ -13,14 +13,25 @@ from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.solve_kpam import KPAM_SOLUTION_DOC
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
+
+
+def closing_alignment(X_WT_place: np.ndarray, approach_W: np.ndarray) -> float:
+    """|y_T . a| at the place pose, in [0, 1], for the place's approach direction a: 0 when the
+    fingers close across it. A placed object settles along its approach (a mug slides down its peg,
+    drops onto a shelf), and then slides along the finger pads instead of onto a finger. Rounded to
+    0.1, so that the grasp planner's score decides among nearly equal ones."""
+    return round(abs(float(X_WT_place[:3, 1] @ approach_W)), 1)
 
 
 class PlanGrasp(Skill):
     """Plan grasps on the segmented cloud, best first, that the arm can reach and then place.
 
     A candidate is kept when IK reaches its grasp and pregrasp poses and, applying the action,
-    its place, pre-place and retreat poses (kpam_bt.manipulation.carry.placeable). When no
+    its place and pre-place poses and the arm can follow the place line and Retreat's exit lines
+    (kpam_bt.manipulation.carry.placeable, kpam_bt.skills.retreat.exit_lines). Placeable candidates
+    are tried in increasing order of `closing_alignment` (the fingers closing across the place's
+    approach direction first), the planner's score deciding among nearly equal ones. When no
     candidate can be placed, those the arm can merely reach are handed on: re-perception may
     correct the action, and the carry's recovery tries other kPAM solutions. It refuses
     (LOW_CONFIDENCE) to plan from a keypoint the category's planner reads (a mug's handle) below
@@ -47,9 +58,9 @@ class PlanGrasp(Skill):
 
         super().setup(**kwargs)
         self.task = self.resources.require("task", self.name)
-        self.cell = self.resources.require("cell", self.name)
+        self.robot = self.resources.require("robot", self.name)
         self.toolbox = self.resources.require("toolbox", self.name)
-        self.problem = build_problem(self.task.kpam, fixture_frames(self.cell.layout))
+        self.problem = build_problem(self.task.kpam, fixture_frames(self.robot.scene.layout))
 
     def update(self) -> Status:
         from kpam_bt.kpam.problem import approach_transform
@@ -57,6 +68,8 @@ class PlanGrasp(Skill):
         from kpam_bt.manipulation.pick import reachable
         from kpam_bt.motion.grasp import plan_grasps
         from kpam_bt.motion.grasp_candidates import MUG_KEYPOINTS, SHOE_KEYPOINTS
+        from kpam_bt.skills.retreat import Retreat, exit_lines
+        from kpam_bt.transforms import transform_points
         from kpam_bt.world.robot import HOME_Q
 
         estimate = self.get_input(keys.KEYPOINTS)
@@ -75,8 +88,17 @@ class PlanGrasp(Skill):
         def plan(test):
             return plan_grasps(self.task.category, points_W, estimate.as_dict(), reachable=test, config=config, rng=rng)
 
-        grasps = plan(placeable(self.toolbox, q_home, T_action, T_approach))
+        retreat = Retreat.Config()
+        keypoints_placed_W = {name: transform_points(T_action, p_W) for name, p_W in estimate.as_dict().items()}
+
+        def retreats_W(X_WT_place: np.ndarray) -> tuple[np.ndarray, ...]:
+            return exit_lines(self.task.category, keypoints_placed_W, X_WT_place, retreat.exit_out_m, retreat.exit_up_m)
+
+        grasps = plan(placeable(self.toolbox, q_home, T_action, T_approach, retreats_W))
         placed = bool(grasps)
+        if placed and self.problem.approach_offset_W is not None:
+            approach_W = self.problem.approach_offset_W / np.linalg.norm(self.problem.approach_offset_W)
+            grasps = sorted(grasps, key=lambda g: closing_alignment(T_action @ g.X_WG, approach_W))
         if not grasps:
             grasps = plan(reachable(self.toolbox, q_home))
         if not grasps:

@@ -1,4 +1,5 @@
-"""Release: open the gripper a little wider than what it holds (fully for a mug), and check that it did."""
+"""Release: open the gripper a little wider than what it holds (fully for a mug), check that it did, and
+leave the object in the planning scene where the hand put it."""
 
 from __future__ import annotations
 
@@ -6,9 +7,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from py_trees.common import Status
+from py_trees.ports import NoDataAvailable, PortInformation
 
 from kpam_bt.skills.codes import ErrorCode
+from kpam_bt.skills.grasp import ExecutedGrasp
 from kpam_bt.skills.motion_skill import MotionSkill
+from kpam_bt.skills import dataflow as keys
 
 
 class Release(MotionSkill):
@@ -19,9 +23,12 @@ class Release(MotionSkill):
     peg needs room to settle), else what the hand holds plus `clearance_m` on each side (a finger
     inside a shoe opened fully would slide under the upper). Fingers that stop more than
     `blocked_margin_m` short of ``min(opening, held + 2 clearance_m)`` did not let go (wedged, or
-    glued by contact friction): the skill fails COLLISION at once, naming what they touch, instead
-    of the retreat dragging the object along and finding no path home tens of seconds later. (A
-    full opening may stop early where the inner finger meets the mug's far wall: that is released.)
+    glued by contact friction): the skill fails COLLISION at once, instead of the retreat dragging
+    the object along and finding no path home tens of seconds later. (A full opening may stop early
+    where the inner finger meets the mug's far wall: that is released.) Once released, the planning
+    scene's object is the held proxy where the hand let go of it (kpam_bt.manipulation.scene.set_down),
+    so the retreat and the way home plan around it (after a failed grasp, which left nothing in the
+hand, the object stays where the round saw it).
     """
 
     @dataclass(frozen=True)
@@ -31,6 +38,11 @@ class Release(MotionSkill):
         full_open_categories: tuple[str, ...] = ("mug",)  # categories released with the hand fully open
         blocked_margin_m: float = 0.004  # fingers this much short of the opening did not let go
 
+    INPUT_PORTS = {
+        keys.GRASP: PortInformation(
+            ExecutedGrasp, required=False, description="the executed grasp and the held object (none when a grasp failed)"
+        )
+    }
     errors = frozenset({ErrorCode.COLLISION, ErrorCode.TIMEOUT})
 
     def start(self) -> Any:
@@ -46,21 +58,23 @@ class Release(MotionSkill):
         else:
             self.width_m = clear_m
         self.required_m = min(self.width_m, clear_m) - self.config.blocked_margin_m
-        return release(self.toolbox, self.cell, self.width_m)
+        return release(self.toolbox, self.width_m)
 
     def done(self) -> Status:
+        from kpam_bt.manipulation.scene import set_down
+        from kpam_bt.manipulation.stages import tool_pose_now
+
         opened_m = self.toolbox.gripper.width_m()
+        force_N = self.robot.gripper_force()
         if opened_m < self.required_m:
-            touched = ", ".join(self._touched()) or "nothing the cell knows"
             message = (
                 f"the fingers stopped at {1000 * opened_m:.1f} mm of the {1000 * self.width_m:.1f} mm commanded, "
-                f"touching {touched}"
+                f"pushing with {force_N:.0f} N: something holds them"
             )
             return self.fail(ErrorCode.COLLISION, message)
+        try:
+            set_down(self.toolbox, self.get_input(keys.GRASP).held, tool_pose_now(self.toolbox))
+        except NoDataAvailable:
+            pass  # letting go after a failed grasp: the object stays where the round saw it
         self.feedback_message = f"open at {1000 * opened_m:.1f} mm"
         return Status.SUCCESS
-
-    def _touched(self) -> list[str]:
-        """The cell bodies the finger links touch now."""
-        touched = self.cell.robot.finger_contact_bodies()
-        return sorted(name for name, body in self.cell.bodies.items() if body in touched)

@@ -18,7 +18,7 @@ from kpam_bt.skills.grasp import ExecutedGrasp
 from kpam_bt.skills.motion_skill import MotionSkill
 from kpam_bt.skills.perception_stage import PERCEPTION_LOG_DOC
 from kpam_bt.skills.solve_kpam import KPAM_SOLUTION_DOC
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 
 class RePerceive(MotionSkill):
@@ -75,9 +75,9 @@ class RePerceive(MotionSkill):
 
         super().setup(**kwargs)
         self.task = self.resources.require("task", self.name)
-        self.problem = build_problem(self.task.kpam, fixture_frames(self.cell.layout))
+        self.problem = build_problem(self.task.kpam, fixture_frames(self.robot.scene.layout))
         self.perception = Perception.for_skill(self.config.segmenter, self.config.detector, self.resources, self.name)
-        self.holding_W = np.array(self.cell.layout.holding_point_W)
+        self.holding_W = np.array(self.robot.scene.layout.holding_point_W)
 
     def start(self) -> Any:
         from kpam_bt.manipulation.stages import tool_pose_now
@@ -88,7 +88,7 @@ class RePerceive(MotionSkill):
         X_WO = X_WT @ held.X_TO
         center_W = X_WO[:3, :3] @ held.hull_O.mean(axis=0) + X_WO[:3, 3]
         side_W = X_WO[:3, 3] - center_W  # O's origin is the keypoints' centroid
-        to_camera_W = self.cell.cameras[self.config.camera].X_WC()[:3, 3] - self.holding_W
+        to_camera_W = self.robot.camera_pose(self.config.camera)[:3, 3] - self.holding_W
         facing_rad = np.arctan2(to_camera_W[1], to_camera_W[0]) - np.arctan2(side_W[1], side_W[0])
         self.yaws_rad = iter(facing_rad + np.deg2rad(self.config.yaw_offsets_deg))
         self.X_WT_start = X_WT
@@ -109,7 +109,7 @@ class RePerceive(MotionSkill):
         recorder = self.resources.recorder
         if recorder is not None:
             recorder.log_pose("holding", X_WT_goal)
-        return move_tool_to(self.toolbox, self.cell, X_WT_goal, held=self.grasp.held)
+        return move_tool_to(self.toolbox, X_WT_goal, held=self.grasp.held)
 
     def retry(self, failure: Any) -> Any:
         if self.motion.steps_taken > 0 or failure.code not in (ErrorCode.UNREACHABLE, ErrorCode.COLLISION):
@@ -156,7 +156,7 @@ class RePerceive(MotionSkill):
         from kpam_bt.transforms import inv
 
         try:
-            view = self.perception.look(self.cell, self.config.camera, self.holding_W, self.task.scene.fixtures)
+            view = self.perception.look(self.robot, self.config.camera, self.holding_W, self.task.scene.fixtures)
         except ObjectNotFoundError as error:
             return self.fail(ErrorCode.NO_OBJECT, f"the object in the hand: {error}")
         record_look(self.resources.recorder, f"{self.config.camera}_in_hand", self.task.category, view)

@@ -13,7 +13,7 @@ from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.perception_stage import PERCEPTION_LOG_DOC, perception_log_with
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 
 KPAM_SOLUTION_DOC = "the action: a KpamSolution (T_action, cost, residuals, status)"
@@ -70,7 +70,7 @@ class SolveKpam(Skill):
 
         super().setup(**kwargs)
         task = self.resources.require("task", self.name)
-        layout = self.resources.cell.layout if self.resources.cell is not None else DEFAULT_LAYOUT
+        layout = self.resources.robot.scene.layout if self.resources.robot is not None else DEFAULT_LAYOUT
         self.problem = build_problem(task.kpam, fixture_frames(layout))
 
     def _solve(self, keypoints_W: dict[str, np.ndarray], index: int):

@@ -1,5 +1,7 @@
 # Put a shoe on the shoe rack (kPAM paper, Sec. 5.1): L2 costs (eq. 6) from p1..p4 to the
-# nominal sole of a 27 cm shoe centred on the rack, toe along the rack's +x; point-to-plane
+# nominal sole of a 23.5 cm shoe centred on the rack, toe along the rack's +x (the middle of the
+# category's 16-31 cm: a rigid action cannot put both ends of a shorter or longer sole on
+# targets made for another length, and splits the difference, at most 3.75 cm each end); point-to-plane
 # costs (eq. 8) keeping p2..p4 on the surface; a half-space (eq. 7) keeping all six keypoints
 # above it. Targets sit 3 mm above the surface so the shoe is released just clear of it.
 # p1..p4 lie almost on one line, so those terms leave the roll about it nearly free (a shoe on
@@ -16,19 +18,19 @@ kpam:
   costs:
     - type: point_to_point     # p1: the toe spring lifts the tip about 8 mm
       keypoint: toe_bottom
-      target: [0.135, 0.0, 0.011]
+      target: [0.1175, 0.0, 0.011]
       frame: shoe_rack/surface
     - type: point_to_point     # p2
       keypoint: ball_bottom
-      target: [0.0594, 0.0, 0.003]
+      target: [0.0517, 0.0, 0.003]
       frame: shoe_rack/surface
     - type: point_to_point     # p3
       keypoint: arch_bottom
-      target: [-0.0216, 0.0, 0.003]
+      target: [-0.0188, 0.0, 0.003]
       frame: shoe_rack/surface
     - type: point_to_point     # p4
       keypoint: heel_bottom
-      target: [-0.135, 0.0, 0.003]
+      target: [-0.1175, 0.0, 0.003]
       frame: shoe_rack/surface
     - type: point_to_plane
       keypoints: [ball_bottom, arch_bottom, heel_bottom]

@@ -1,6 +1,6 @@
 """The pick-and-place tree every task shares, its ablation variants, and the registered builder objects.
 
-Data flow (docs/architecture.md, One trial; keys in `kpam_bt.trees.dataflow`), recoveries from the inside out::
+Data flow (docs/architecture.md, One trial; keys in `kpam_bt.skills.dataflow`), recoveries from the inside out::
 
     mug_on_rack {-}
         Pick and place (recoveries <= R)      regrasp on GRASP_FAILED | GRASP_LOST | UNREACHABLE:
@@ -40,7 +40,7 @@ from kpam_bt import registry
 from kpam_bt.errors import RegistryError
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 from kpam_bt.trees.idioms import forget, next_alternative, recovery, with_recoveries
 from kpam_bt.trees.wiring import check_wiring
 

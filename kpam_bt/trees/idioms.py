@@ -33,25 +33,7 @@ from py_trees.composites import Composite
 from py_trees.ports import NoDataAvailable, PortInformation
 
 from kpam_bt.skills.base import ERROR_KEY, ERROR_PORT, Skill
-from kpam_bt.skills.codes import ErrorCode, ErrorReport
-
-RECOVERIES_KEY = "recoveries"
-"""Blackboard key of the tuple of `RecoveryRecord`s fired so far in a run (the run result reports it)."""
-
-
-@dataclass(frozen=True)
-class RecoveryRecord:
-    """One recovery that fired: its name and the error that triggered it."""
-
-    name: str
-    code: ErrorCode
-    skill: str
-    message: str
-
-    def as_dict(self) -> dict[str, str]:
-        """One entry of the run JSON's ``recoveries`` list."""
-        return {"name": self.name, "code": self.code.name, "skill": self.skill, "message": self.message}
-
+from kpam_bt.skills.codes import RECOVERIES_KEY, ErrorCode, ErrorReport, RecoveryRecord
 
 class ErrorCodeIn(Skill):
     """Condition: succeeds only when the last error's code is one of the configured codes."""

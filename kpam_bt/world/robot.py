@@ -205,10 +205,3 @@ class Robot:
                 lower, upper = np.min(vertices_I, axis=0), np.max(vertices_I, axis=0)
                 parts.append(Part(X_WI @ make_X(p=0.5 * (lower + upper)), half_extents_m=tuple(0.5 * (upper - lower))))
         return parts
-
-    def finger_contact_bodies(self) -> set[int]:
-        """The pybullet bodies the finger links touch now."""
-        touched: set[int] = set()
-        for finger in FINGER_JOINTS:
-            touched |= {c[2] for c in p.getContactPoints(self.body, linkIndexA=finger, physicsClientId=self.client)}
-        return touched

@@ -18,16 +18,11 @@ import numpy as np
 from kpam_bt.eval.trial import trial_asset
 from kpam_bt.eval.trial_cmd import check_flags
 from kpam_bt.perception.pointcloud import backproject
-from kpam_bt.registry import registrations
+from kpam_bt.registry import category_keypoints
 from kpam_bt.task import Task, load_task
 from kpam_bt.viz.recorder import Recorder
 from kpam_bt.world.cell import CAMERA_NAMES, Cell
 from kpam_bt.world.objects.asset import ObjectAsset
-
-
-def category_keypoints() -> dict[str, tuple[str, ...]]:
-    """Every installed category's keypoint names, for the recording's AnnotationContext."""
-    return {name: tuple(registration.load().keypoint_names) for name, registration in registrations("category").items()}
 
 
 def record_scene(task: Task, asset: ObjectAsset, seed: int, rerun_path: Path) -> None:

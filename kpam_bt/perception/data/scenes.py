@@ -127,7 +127,7 @@ class LabelledFrame:
 
     keypoints_W (P, 3) [m] are the object's true keypoints at capture, in keypoint_names order;
     keypoint_state (P,) indexes KEYPOINT_STATES. robot_parts are the robot's boxes at capture
-    (kpam_bt.skills.perception_stage.robot_parts). clean_depth is the exact rendered depth [m].
+    (kpam_bt.world.robot.Robot.collision_boxes, as the robot interface's link_boxes). clean_depth is the exact rendered depth [m].
     """
 
     observation: Observation
@@ -476,8 +476,6 @@ class _Scene:
         observation, clean = render(
             self.cell.client, camera_name, camera.config, X_WC, _random_lighting(self.rng, self.config), noise_rng
         )
-        from kpam_bt.skills.perception_stage import robot_parts
-
         ids = observation.segmentation
         semantic = np.zeros(ids.shape, np.uint8)
         for body, category_id in self.category_of_body.items():
@@ -497,7 +495,7 @@ class _Scene:
             instance=self.instances[self.category],
             scene=self.index,
             tags=self.asset.tags,
-            robot_parts=tuple(robot_parts(self.cell)),
+            robot_parts=tuple(self.cell.robot.collision_boxes()),
             fixtures=self.fixtures,
             layout=self.cell.layout,
             clean_depth=clean,

@@ -30,7 +30,7 @@ from kpam_bt.perception.keypoints import KeypointEstimate
 from kpam_bt.skills.base import Skill
 from kpam_bt.skills.codes import ErrorCode
 from kpam_bt.skills.perception_stage import PERCEPTION_LOG_DOC, perception_log_with
-from kpam_bt.trees import dataflow as keys
+from kpam_bt.skills import dataflow as keys
 
 
 class PoseBaselineAction(Skill):
@@ -82,7 +82,7 @@ class PoseBaselineAction(Skill):
 
         super().setup(**kwargs)
         task = self.resources.require("task", self.name)
-        layout = self.resources.cell.layout if self.resources.cell is not None else DEFAULT_LAYOUT
+        layout = self.resources.robot.scene.layout if self.resources.robot is not None else DEFAULT_LAYOUT
         frames = fixture_frames(layout)
         self.problem = build_problem(task.kpam, frames)
         self.reference = reference_instance(task, frames, self.config.reference_source())
