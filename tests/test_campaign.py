@@ -21,7 +21,8 @@ import pytest
 from kpam_bt.cli import build_parser, main
 from kpam_bt.errors import UserInputError
 from kpam_bt.eval import campaign
-from kpam_bt.eval.campaign import CampaignInterrupted, run_campaign
+from kpam_bt.eval.aggregate import judge_statistics, wilson_interval
+from kpam_bt.eval.campaign import CampaignInterrupted, PlannedTrial, run_campaign
 
 TASK = "mug_on_shelf"
 TREES = ["mug_on_shelf", "mug_on_shelf_no_recovery"]
@@ -48,6 +49,14 @@ def scripted_trial(spec):
             "reperceived": None,
         },
     }
+
+
+def measured_trial(spec):
+    """scripted_trial, with the judge's bottom_center error (1 cm x seed) where the trial succeeded."""
+    result = scripted_trial(spec)
+    if result["success"]:
+        result["metrics"] = {"bottom_center_error_m": 0.01 * spec.seed}
+    return result
 
 
 def crashing_trial(spec):
@@ -122,6 +131,33 @@ def test_every_trial_is_in_its_log_and_the_summary_and_config_say_what_ran(tmp_p
     assert config["start_pose"] == "upright" and config["objects_dir"] is None and config["tree_options"] == {}
     out = capsys.readouterr().out
     assert out.count(" seed ") == 10 and "FAILED GRASP_FAILED: the mug slipped" in out  # one line per trial
+    assert out.splitlines()[-1] == f"report: {tmp_path / 'report.html'}" and (tmp_path / "report.html").is_file()
+
+
+def test_the_summary_has_the_judges_statistics_and_wilson_intervals_overall_and_per_tag(tmp_path, monkeypatch):
+    monkeypatch.setattr(campaign, "_run", measured_trial)
+    summary = run_campaign(TASK, trials=6, perception=["oracle"], out_dir=tmp_path, record="none")
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+    run, logged = summary["perception"]["oracle"]["trees"][TASK], results(tmp_path)
+    assert (run["successes"], run["success_interval_95"]) == (4, list(wilson_interval(4, 6)))
+    assert run["judge"] == judge_statistics(logged)
+    assert run["judge"]["below"]["bottom_center_error_m"]["count"] == 2  # seeds 0 and 1 (2 and 5 failed; 3 cm is not under)
+    assert summary["object_tags"]["mug_test_0004"] == ["small"] and summary["object_tags"]["mug_test_0000"] == ["regular"]
+    small = run["by_tag"]["small"]  # test mug 4
+    assert small == {"trials": 1, "successes": 1, "success_interval_95": list(wilson_interval(1, 1)),
+                     "judge": judge_statistics([logged[4]])}
+    assert run["by_tag"]["regular"]["judge"] == judge_statistics(logged[:4] + logged[5:])
+
+
+def test_planned_trials_keep_an_object_and_change_the_seed(tmp_path, scripted):
+    planned = [PlannedTrial(seed, object_index=3) for seed in (7, 8)] + [PlannedTrial(2, object_index=0)]
+    run_campaign(TASK, trials=planned, perception=["oracle"], out_dir=tmp_path, record="none")
+    assert [(r["seed"], r["object"]) for r in results(tmp_path)] == [(7, "mug_test_0003"), (8, "mug_test_0003"), (2, "mug_test_0000")]
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["seeds"] == [7, 8, 2] and config["objects"] == ["mug_test_0003", "mug_test_0003", "mug_test_0000"]
+    assert sorted(p.name for p in (tmp_path / "objects").iterdir()) == ["mug_test_0000", "mug_test_0003"]
+    with pytest.raises(UserInputError, match="seed 7 is planned more than once"):
+        run_campaign(TASK, trials=[PlannedTrial(7, 0), PlannedTrial(7, 1)], perception=["oracle"], out_dir=tmp_path / "b")
 
 
 def killed_copy(finished: Path, folder: Path, lines: int) -> None:
@@ -252,7 +288,9 @@ def test_ctrl_c_keeps_the_finished_trials_and_says_how_to_resume(tmp_path, scrip
     assert summary["complete"] is False
     assert summary["perception"]["oracle"]["trees"][TREES[0]]["trials"] == len(results(stopped)) == 3
     assert main(resume[1:]) == 0
-    assert files(stopped) == files(whole)
+    report = "report.html"  # each names its own folder
+    assert files(stopped).keys() == files(whole).keys() and report in files(whole)
+    assert {k: v for k, v in files(stopped).items() if k != report} == {k: v for k, v in files(whole).items() if k != report}
 
 
 def test_ctrl_c_in_a_worker_stops_the_campaign_the_same_way(tmp_path, monkeypatch, capsys):

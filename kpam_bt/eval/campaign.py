@@ -4,20 +4,29 @@
                            perception=["learned", "oracle"], workers=2)
     summary = run_campaign("mug_on_shelf", trials=20, object_pose="lying")   # the task's mugs, started on their side
     summary = run_campaign("mug_on_rack", trials=20, resume=True)           # continue an interrupted campaign
+    summary = run_campaign("shoe_on_rack", trials=[PlannedTrial(seed=5 * k + j, object_index=k)
+                                                   for k in range(20) for j in range(5)])  # 5 starts per shoe
 
-Trial i of a campaign uses seed i and object i: the category's test-split instance i (generated
-once into ``<out>/objects``), or the i-th asset directory of ``objects_dir`` (cycled). Every
-(tree, stage) sees the same objects and seeds, so they are compared side by side.
+A trial is a `PlannedTrial`: its seed (which fixes the start pose, the depth noise and the
+planner's and oracle's streams; kpam_bt/eval/trial.py) and the index of its object: the
+category's test-split instance with that index (generated once into ``<out>/objects``), or the
+asset directory of ``objects_dir`` with that index in name order (cycled). ``trials=N`` is
+``PlannedTrial(i, i)`` for i < N: trial i uses seed i and object i. Every (tree, stage) sees the
+same objects and seeds, so they are compared side by side. The paper's protocol
+(kpam_bt/eval/protocol.py) plans several seeds per object.
 
 Files, in ``<out>``; a start pose other than the task's own (`object_pose`) adds ``@<pose>`` to
 every name below except ``objects/``, so campaigns of one task from different starts share a
 folder (and its generated objects) without touching each other's files:
 
-    config.json                           what ran (`CONFIG_FIELDS`); written when the campaign starts
-    summary.json                          `summarise` per (stage, tree), rewritten atomically after every trial
+    config.json                           what ran (`CONFIG_FIELDS`; ``seeds`` and ``objects`` in trial order);
+                                          written when the campaign starts
+    summary.json                          `summarise` per (stage, tree), with the judges' statistics and Wilson
+                                          intervals, and each object's tags; rewritten atomically after every trial
     <stage>/<tree>/trials.jsonl           one run JSON per line, appended (flushed, fsynced) as each trial ends
     <stage>/<tree>/recordings/seed_<n>.rrd   rerun recordings (`record`)
     objects/                              the generated test instances
+    report.html                           written by ``kpam-bt eval`` at the end (kpam_bt/eval/report.py)
 
 Nothing is created, opened for writing or truncated before every input is validated (task, trees
 and `tree_options`, stages and their networks, start pose, objects, workers, limits, the out
@@ -64,6 +73,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from kpam_bt.errors import UserInputError, choices
+from kpam_bt.eval.aggregate import judge_statistics, wilson_interval
 
 if TYPE_CHECKING:
     from kpam_bt.world.objects.asset import ObjectAsset
@@ -83,7 +93,26 @@ CONFIG_FIELDS = (
 WORKERS_PER_CORE_LIMIT = 4
 KILL_GRACE_S = 1.0  # a worker dumps its stack at the trial's limit and is killed this much later
 WORKER_START_LIMIT_S = 120.0  # a worker that has not begun its trial by then is killed
-RESULT_FIELDS = ("seed", "tree", "object", "start_pose", "success", "failure_reason", "recoveries", "perception", "timings")
+RESULT_FIELDS = (
+    "seed", "tree", "object", "start_pose", "success", "failure_reason", "metrics", "recoveries", "perception", "timings",
+)
+"""What a line of trials.jsonl must hold to be read back (resume, report)."""
+SEED_LIMIT = 2**32  # seeds are 0 .. SEED_LIMIT - 1, as `kpam-bt run --seed` takes them
+
+
+@dataclass(frozen=True)
+class PlannedTrial:
+    """One trial of a campaign: `seed` fixes its start pose and every random stream; `object_index` picks its object
+    (the category's test-split instance with that index, or the asset directory of ``objects_dir`` with that index in
+    name order, cycled)."""
+
+    seed: int
+    object_index: int
+
+
+def numbered_trials(count: int) -> tuple[PlannedTrial, ...]:
+    """``trials=count``: trial i uses seed i and object i."""
+    return tuple(PlannedTrial(i, i) for i in range(count))
 
 
 @dataclass(frozen=True)
@@ -135,8 +164,8 @@ def check_workers(workers: int) -> str | None:
     return None
 
 
-def given_objects(task: Any, trials: int, objects_dir: str | Path) -> list[ObjectAsset]:
-    """The object of each trial from the asset directories in `objects_dir`, cycled (read only)."""
+def given_objects(task: Any, indices: Sequence[int], objects_dir: str | Path) -> dict[int, ObjectAsset]:
+    """Object index -> asset: the asset directories in `objects_dir` in name order, cycled (read only)."""
     from kpam_bt.world.objects.asset import load_asset
 
     folder = Path(objects_dir)
@@ -147,21 +176,21 @@ def given_objects(task: Any, trials: int, objects_dir: str | Path) -> list[Objec
     wrong = [a.name for a in assets if a.category != task.category]
     if wrong:
         raise UserInputError(f"--objects {folder}: {', '.join(wrong)} are not of category '{task.category}' (task {task.name})")
-    return [assets[i % len(assets)] for i in range(trials)]
+    return {index: assets[index % len(assets)] for index in indices}
 
 
-def generated_objects(category_name: str, trials: int, folder: Path) -> list[ObjectAsset]:
-    """The category's test instances 0 .. trials - 1, generated into `folder` unless already there."""
+def generated_objects(category_name: str, indices: Sequence[int], folder: Path) -> dict[int, ObjectAsset]:
+    """Object index -> the category's test instance with that index, generated into `folder` unless already there."""
     from kpam_bt import registry
     from kpam_bt.world.objects.asset import load_asset
     from kpam_bt.world.objects.instance import instance_name
 
     category = registry.load("category", category_name)
-    assets = []
-    for index in range(trials):
+    assets = {}
+    for index in dict.fromkeys(indices):
         existing = folder / instance_name(category.name, "test", index)
         directory = existing if (existing / "object.yaml").is_file() else category.generate("test", index, folder)
-        assets.append(load_asset(directory))
+        assets[index] = load_asset(directory)
     return assets
 
 
@@ -182,23 +211,28 @@ class _Run:
 
 
 @dataclass(frozen=True)
-class _Plan:
-    """Everything a campaign needs, validated; nothing written yet."""
+class CampaignPlan:
+    """Everything a campaign needs, validated (`plan_campaign`); nothing written yet. `run_plan` runs it."""
 
     task_arg: str
     task: Any
     runs: tuple[_Run, ...]
     stages: tuple[Any, ...]
-    seeds: tuple[int, ...]
+    planned: tuple[PlannedTrial, ...]
     out: Path
     suffix: str
     config: dict[str, Any]
-    given: list[ObjectAsset] | None
+    given: dict[int, ObjectAsset] | None
     finished: dict[_Run, dict[int, dict[str, Any]]]
     cut_short: dict[Path, int]  # a log whose last line a kill cut short -> the length to keep
     tree_options: dict[str, Any]
     record: str
     trial_timeout_s: float
+    workers: int
+
+    @property
+    def seeds(self) -> tuple[int, ...]:
+        return tuple(trial.seed for trial in self.planned)
 
     @property
     def config_path(self) -> Path:
@@ -217,20 +251,41 @@ def _collect(problems: list[str], check: Callable[[], Any]) -> Any:
         return None
 
 
-def _plan(
-    task_name: str, trials: int, trees: Sequence[str] | None, perception: Sequence[str] | None, workers: int,
-    objects_dir: str | Path | None, out_dir: str | Path, object_pose: str | None, resume: bool,
-    trial_timeout_s: float, record: str, tree_options: Mapping[str, Any] | None,
-) -> _Plan:
-    """Validate every input (every problem found, at once) and read what a resumed campaign finished; write nothing."""
+def _check_planned(trials: int | Sequence[PlannedTrial], problems: list[str]) -> tuple[PlannedTrial, ...]:
+    if isinstance(trials, int):
+        if trials < 1:
+            problems.append(f"--trials {trials}: must be at least 1")
+        return numbered_trials(trials)
+    planned = tuple(trials)
+    if not planned:
+        problems.append("trials: no trial planned")
+    for trial in planned:
+        if not (isinstance(trial.seed, int) and 0 <= trial.seed < SEED_LIMIT):
+            problems.append(f"trials: seed {trial.seed!r} is not an integer in 0..{SEED_LIMIT - 1}")
+        if not (isinstance(trial.object_index, int) and trial.object_index >= 0):
+            problems.append(f"trials: object index {trial.object_index!r} (seed {trial.seed}) is not an integer >= 0")
+    twice = sorted(seed for seed, n in Counter(trial.seed for trial in planned).items() if n > 1)
+    if twice:
+        problems.append(f"trials: seed {twice[0]} is planned more than once (a trial is known by its seed)")
+    return planned
+
+
+def plan_campaign(
+    task_name: str, *, trials: int | Sequence[PlannedTrial], trees: Sequence[str] | None = None,
+    perception: Sequence[str] | None = None, workers: int = 1, objects_dir: str | Path | None = None,
+    out_dir: str | Path = "runs/eval", object_pose: str | None = None, resume: bool = False,
+    trial_timeout_s: float = DEFAULT_TRIAL_TIMEOUT_S, record: str = DEFAULT_RECORD,
+    tree_options: Mapping[str, Any] | None = None,
+) -> CampaignPlan:
+    """Validate every input of `run_campaign` (every problem found, at once, as one UserInputError) and read what a
+    resumed campaign finished; write nothing."""
     from kpam_bt import __version__, registry
     from kpam_bt.eval.trial import with_start_pose
     from kpam_bt.skills.perception_stage import DEFAULT_STAGE, load_networks, perception_stage
     from kpam_bt.task import load_task
 
     problems: list[str] = []
-    if trials < 1:
-        problems.append(f"--trials {trials}: must be at least 1")
+    planned = _check_planned(trials, problems)
     _collect(problems, lambda: check_workers(workers))
     if not (math.isfinite(trial_timeout_s) and trial_timeout_s > 0):
         problems.append(f"--trial-timeout-s {trial_timeout_s}: must be a positive number of seconds")
@@ -253,18 +308,18 @@ def _plan(
         raise UserInputError(problems)
     if any(stage.uses_networks for stage in stages):
         load_networks(task.category)  # a missing or corrupt checkpoint too (ModelError)
-    given = None if objects_dir is None else given_objects(task, trials, objects_dir)
+    indices = [trial.object_index for trial in planned]
+    given = None if objects_dir is None else given_objects(task, indices, objects_dir)
     start_pose = task.scene.object_pose
     suffix = "" if start_pose == own.scene.object_pose else f"@{start_pose}"
     out = Path(out_dir)
     runs = tuple(_Run(stage.name, tree, out / stage.name / f"{tree}{suffix}") for stage in stages for tree in trees)
-    seeds = tuple(range(trials))
     if given is None:
         from kpam_bt.world.objects.instance import instance_name
 
-        names = [instance_name(task.category, "test", seed) for seed in seeds]
+        names = [instance_name(task.category, "test", index) for index in indices]
     else:
-        names = [asset.name for asset in given]
+        names = [given[index].name for index in indices]
     config = _plain({
         "format_version": CONFIG_FORMAT_VERSION,
         "kpam_bt_version": __version__,
@@ -272,15 +327,15 @@ def _plan(
         "start_pose": start_pose,
         "trees": trees,
         "perception": [stage.name for stage in stages],
-        "seeds": list(seeds),
+        "seeds": [trial.seed for trial in planned],
         "objects": names,
         "objects_dir": None if objects_dir is None else str(Path(objects_dir).resolve()),
         "tree_options": options,
         "trial_timeout_s": float(trial_timeout_s),
     })
-    plan = _Plan(
-        task_name, task, runs, stages, seeds, out, suffix, config, given, {run: {} for run in runs}, {}, options, record,
-        float(trial_timeout_s),
+    plan = CampaignPlan(
+        task_name, task, runs, stages, planned, out, suffix, config, given, {run: {} for run in runs}, {}, options,
+        record, float(trial_timeout_s), workers,
     )
     _check_out_folder(plan, resume)
     return plan
@@ -291,7 +346,7 @@ def _plain(value: Any) -> Any:
     return json.loads(json.dumps(value))
 
 
-def _check_out_folder(plan: _Plan, resume: bool) -> None:
+def _check_out_folder(plan: CampaignPlan, resume: bool) -> None:
     """The out folder can be written and holds no results of this campaign, or (resume) this campaign's own."""
     out = plan.out
     existing_parent = next((p for p in (out, *out.parents) if p.exists()), Path("."))
@@ -347,7 +402,7 @@ def _shown(value: Any) -> str:
     return json.dumps(value)
 
 
-def _finished(run: _Run, plan: _Plan, problems: list[str]) -> tuple[dict[int, dict[str, Any]], int | None]:
+def _finished(run: _Run, plan: CampaignPlan, problems: list[str]) -> tuple[dict[int, dict[str, Any]], int | None]:
     """The results in `run`'s log by seed, and the length to cut it to when its last line is unfinished (else None).
 
     The last line is unfinished when it has no newline or is not JSON (a kill during the write); any other
@@ -377,7 +432,7 @@ def _finished(run: _Run, plan: _Plan, problems: list[str]) -> tuple[dict[int, di
     return results, (keep if keep < len(data) else None)
 
 
-def _of_run(result: Any, run: _Run, plan: _Plan) -> bool:
+def _of_run(result: Any, run: _Run, plan: CampaignPlan) -> bool:
     """Whether `result` is a run JSON of one of `run`'s trials (tree, stage, start pose, one of the seeds)."""
     if not (isinstance(result, dict) and all(key in result for key in RESULT_FIELDS) and isinstance(result["perception"], dict)):
         return False
@@ -388,14 +443,22 @@ def _of_run(result: Any, run: _Run, plan: _Plan) -> bool:
 # ---- files --------------------------------------------------------------------------------------------------------
 
 
-def write_json_atomically(path: Path, value: Any) -> None:
-    """`value` as JSON in `path`, through a hidden temporary file beside it (fsynced, then renamed into place)."""
+def write_text_atomically(path: Path, text: str) -> None:
+    """`text` in `path`, through a hidden temporary file beside it (fsynced, then renamed into place)."""
     staging = path.with_name(f".{path.name}.tmp")
-    with staging.open("w", encoding="utf-8") as file:
-        file.write(json.dumps(value, indent=2))
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(staging, path)
+    try:
+        with staging.open("w", encoding="utf-8") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(staging, path)
+    finally:
+        staging.unlink(missing_ok=True)
+
+
+def write_json_atomically(path: Path, value: Any) -> None:
+    """`value` as JSON in `path`, atomically (`write_text_atomically`)."""
+    write_text_atomically(path, json.dumps(value, indent=2))
 
 
 class _TrialLog:
@@ -687,20 +750,35 @@ def _median(values: Iterator[float | None]) -> float | None:
     return statistics.median(known) if known else None
 
 
-def summarise(results: Sequence[dict[str, Any]], tags: dict[str, tuple[str, ...]]) -> dict[str, Any]:
-    """Success counts (overall and per object tag), failure codes (the runner's CRASH and TRIAL_TIMEOUT among
-    them), recoveries fired, median keypoint errors at perception time (`median_keypoint_errors`) and median trial
-    time (a trial the runner stopped has no simulated time)."""
-    by_tag: dict[str, list[bool]] = {}
-    for result in results:
-        for tag in tags.get(result["object"], ()):
-            by_tag.setdefault(tag, []).append(result["success"])
-    successes = sum(r["success"] for r in results)
+def success_counts(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """``{"trials", "successes", "success_interval_95", "judge"}``: the Wilson 95 % interval of the success rate
+    ([low, high], None without trials) and `judge_statistics` of `results`."""
+    successes = sum(bool(r["success"]) for r in results)
     return {
         "trials": len(results),
         "successes": successes,
-        "success_rate": successes / len(results) if results else 0.0,
-        "by_tag": {tag: {"trials": len(v), "successes": sum(v)} for tag, v in sorted(by_tag.items())},
+        "success_interval_95": list(wilson_interval(successes, len(results))) if results else None,
+        "judge": judge_statistics(results),
+    }
+
+
+def summarise(results: Sequence[dict[str, Any]], tags: Mapping[str, Sequence[str]]) -> dict[str, Any]:
+    """Success counts with their Wilson interval and the judges' statistics (`success_counts`; overall and per object
+    tag), failure codes (the runner's CRASH and TRIAL_TIMEOUT among them), recoveries fired, median keypoint errors
+    at perception time (`median_keypoint_errors`) and median trial time (a trial the runner stopped has no
+    simulated time)."""
+    by_tag: dict[str, list[dict[str, Any]]] = {}
+    for result in results:
+        for tag in tags.get(result["object"], ()):
+            by_tag.setdefault(tag, []).append(result)
+    counts = success_counts(results)
+    return {
+        "trials": counts["trials"],
+        "successes": counts["successes"],
+        "success_rate": counts["successes"] / len(results) if results else 0.0,
+        "success_interval_95": counts["success_interval_95"],
+        "judge": counts["judge"],
+        "by_tag": {tag: success_counts(tagged) for tag, tagged in sorted(by_tag.items())},
         "failures": dict(Counter(r["failure_reason"]["code"] for r in results if r["failure_reason"])),
         "recoveries": dict(Counter(record["name"] for r in results for record in r["recoveries"])),
         "trials_with_recovery": sum(bool(r["recoveries"]) for r in results),
@@ -710,9 +788,9 @@ def summarise(results: Sequence[dict[str, Any]], tags: dict[str, tuple[str, ...]
     }
 
 
-def _summary(plan: _Plan, results: dict[_Run, dict[int, dict[str, Any]]], tags: dict[str, tuple[str, ...]]) -> dict[str, Any]:
+def _summary(plan: CampaignPlan, results: dict[_Run, dict[int, dict[str, Any]]], tags: dict[str, tuple[str, ...]]) -> dict[str, Any]:
     """summary.json: per stage and tree, `summarise` over the finished trials in seed order, and their recordings
-    (paths relative to the out folder)."""
+    (paths relative to the out folder); each object's tags."""
     trees: dict[str, dict[str, Any]] = {stage.name: {} for stage in plan.stages}
     for run in plan.runs:
         finished = [results[run][seed] for seed in sorted(results[run])]
@@ -729,6 +807,7 @@ def _summary(plan: _Plan, results: dict[_Run, dict[int, dict[str, Any]]], tags: 
         "perception": {
             stage.name: {"reads_ground_truth": stage.reads_ground_truth, "trees": trees[stage.name]} for stage in plan.stages
         },
+        "object_tags": {name: list(object_tags) for name, object_tags in sorted(tags.items())},
     }
 
 
@@ -738,7 +817,7 @@ def _summary(plan: _Plan, results: dict[_Run, dict[int, dict[str, Any]]], tags: 
 def run_campaign(
     task_name: str,
     *,
-    trials: int,
+    trials: int | Sequence[PlannedTrial],
     trees: Sequence[str] | None = None,
     perception: Sequence[str] | None = None,
     workers: int = 1,
@@ -752,37 +831,48 @@ def run_campaign(
     tree_options: Mapping[str, Any] | None = None,
     progress: bool = False,
 ) -> dict[str, Any]:
-    """Run `trials` trials per (tree, perception stage; default ``learned``), from `object_pose` (default: the
-    task's own), in `workers` processes; returns summary.json: ``{"task", "start_pose", "trials", "complete",
-    "perception": {stage: {"reads_ground_truth", "trees": {tree: summary}}}}`` (files and rules: see the module).
+    """Run `trials` (a count, or `PlannedTrial` seeds and objects) per (tree, perception stage; default
+    ``learned``), from `object_pose` (default: the task's own), in `workers` processes; returns summary.json:
+    ``{"task", "start_pose", "trials", "complete", "perception": {stage: {"reads_ground_truth", "trees": {tree:
+    summary}}}, "object_tags"}`` (files and rules: see the module).
 
     `on_result` gets each new trial's run JSON; `progress` shows a progress bar on stderr. Raises UserInputError
     before writing anything, and CampaignInterrupted on Ctrl-C (the finished trials kept)."""
-    plan = _plan(
-        task_name, trials, trees, perception, workers, objects_dir, out_dir, object_pose, resume, trial_timeout_s,
-        record, tree_options,
+    plan = plan_campaign(
+        task_name, trials=trials, trees=trees, perception=perception, workers=workers, objects_dir=objects_dir,
+        out_dir=out_dir, object_pose=object_pose, resume=resume, trial_timeout_s=trial_timeout_s, record=record,
+        tree_options=tree_options,
     )
+    return run_plan(plan, on_result=on_result, progress=progress)
+
+
+def run_plan(
+    plan: CampaignPlan, *, on_result: Callable[[dict[str, Any]], Any] | None = None, progress: bool = False
+) -> dict[str, Any]:
+    """Run a campaign `plan_campaign` validated (`run_campaign`, from its first write on)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the workers
     plan.out.mkdir(parents=True, exist_ok=True)
-    assets = plan.given if plan.given is not None else generated_objects(plan.task.category, trials, plan.out / "objects")
+    indices = [trial.object_index for trial in plan.planned]
+    by_index = plan.given if plan.given is not None else generated_objects(plan.task.category, indices, plan.out / "objects")
+    assets = {trial.seed: by_index[trial.object_index] for trial in plan.planned}
     write_json_atomically(plan.config_path, plan.config)  # the folder holds this campaign from here on
     for log, keep in plan.cut_short.items():
         os.truncate(log, keep)
-    tags = {asset.name: tuple(asset.tags) for asset in assets}
+    tags = {asset.name: tuple(asset.tags) for asset in assets.values()}
     results = {run: dict(finished) for run, finished in plan.finished.items()}
     write_json_atomically(plan.summary_path, _summary(plan, results, tags))
-    return _execute(plan, assets, results, tags, workers, on_result, progress)
+    return _execute(plan, assets, results, tags, on_result, progress)
 
 
-def _wants_recording(plan: _Plan, result: Mapping[str, Any]) -> bool:
+def _wants_recording(plan: CampaignPlan, result: Mapping[str, Any]) -> bool:
     if stopped_by_runner(result):
         return False
     return plan.record == "all" or (plan.record == "failures" and not result["success"])
 
 
 def _execute(
-    plan: _Plan, assets: list[ObjectAsset], results: dict[_Run, dict[int, dict[str, Any]]], tags: dict[str, tuple[str, ...]],
-    workers: int, on_result: Callable[[dict[str, Any]], Any] | None, progress: bool,
+    plan: CampaignPlan, assets: dict[int, ObjectAsset], results: dict[_Run, dict[int, dict[str, Any]]],
+    tags: dict[str, tuple[str, ...]], on_result: Callable[[dict[str, Any]], Any] | None, progress: bool,
 ) -> dict[str, Any]:
     from tqdm import tqdm
 
@@ -815,7 +905,7 @@ def _execute(
             tqdm(total=total, initial=finished, unit="trial", file=sys.stderr, disable=not progress, dynamic_ncols=True)
         )
         try:
-            pool = stack.enter_context(_TrialPool(max(1, min(workers, len(jobs))), _run, plan.trial_timeout_s))
+            pool = stack.enter_context(_TrialPool(max(1, min(plan.workers, len(jobs))), _run, plan.trial_timeout_s))
             while jobs or pool.running:
                 while jobs and pool.has_room():
                     run, seed, records_only = jobs.popleft()

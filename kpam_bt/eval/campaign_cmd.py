@@ -1,9 +1,16 @@
-"""`kpam-bt eval TASK [--trials N] [--workers K] [--tree NAME ...] [--perception STAGE ...] [--start-pose POSE] [--objects DIR] [--out DIR] [--resume] [--trial-timeout-s S] [--record MODE] [--json]`.
+"""`kpam-bt eval TASK [--trials N] [--workers K] [--tree NAME ...] [--perception STAGE ...] [--start-pose POSE] [--objects DIR] [--out DIR] [--resume] [--trial-timeout-s S] [--record MODE] [--json]`,
+and `kpam-bt eval --protocol paper [--dry-run] [--tree NAME ...] [--perception STAGE ...] [--out DIR] ...`.
 
 Every (tree, perception stage) runs on the same seeds and objects, from the same kind of start pose
 (default: the task's own); the table has one row for each. A progress bar on stderr when it is a
-terminal, else one line per trial. Ctrl-C keeps the finished trials, prints the command that
-resumes the campaign and exits 130.
+terminal, else one line per trial. At the end the campaign folder's report.html is written
+(kpam_bt/eval/report.py) and its path printed. Ctrl-C keeps the finished trials, prints the
+command that resumes the campaign and exits 130.
+
+With ``--protocol paper`` the paper's evaluation runs (kpam_bt/eval/protocol.py): one campaign
+folder per task under --out (default runs/paper), the trials fixed by the protocol (so no TASK,
+--trials, --objects or --start-pose), one report for all of them. ``--dry-run`` prints its trial
+plan and runs nothing.
 """
 
 from __future__ import annotations
@@ -13,6 +20,7 @@ import json
 import shlex
 import sys
 
+from kpam_bt.errors import UserInputError
 from kpam_bt.eval.campaign import (
     CRASH,
     DEFAULT_RECORD,
@@ -22,6 +30,10 @@ from kpam_bt.eval.campaign import (
     check_workers,
     run_campaign,
 )
+
+DEFAULT_TRIALS = 20
+DEFAULT_OUT = "runs/eval"
+PROTOCOL_OUT = "runs/paper"
 
 
 def _progress(result: dict) -> None:
@@ -40,8 +52,12 @@ def _errors(medians: dict) -> str:
 
 
 def resume_command(args: argparse.Namespace) -> str:
-    """The command line that continues the campaign `args` started."""
-    words = ["kpam-bt", "eval", args.task, "--trials", str(args.trials)]
+    """The command line that continues the campaign (or protocol) `args` started."""
+    words = ["kpam-bt", "eval"]
+    if args.protocol:
+        words += ["--protocol", args.protocol]
+    else:
+        words += [args.task, "--trials", str(_trials(args))]
     for tree in args.trees or ():
         words += ["--tree", tree]
     for stage in args.perception or ():
@@ -50,7 +66,7 @@ def resume_command(args: argparse.Namespace) -> str:
         words += ["--start-pose", args.start_pose]
     if args.objects_dir:
         words += ["--objects", args.objects_dir]
-    words += ["--out", args.out_dir]
+    words += ["--out", _out_dir(args)]
     if args.workers != 1:
         words += ["--workers", str(args.workers)]
     if args.trial_timeout_s != DEFAULT_TRIAL_TIMEOUT_S:
@@ -60,32 +76,77 @@ def resume_command(args: argparse.Namespace) -> str:
     return shlex.join([*words, "--resume"])
 
 
-def main(args: argparse.Namespace) -> int:
-    warning = check_workers(args.workers)
-    if warning:
-        print(f"kpam-bt eval: warning: {warning}", file=sys.stderr)
-    progress = sys.stderr.isatty()
-    try:
-        summary = run_campaign(
-            args.task, trials=args.trials, trees=args.trees, perception=args.perception, workers=args.workers,
-            objects_dir=args.objects_dir, out_dir=args.out_dir, on_result=None if progress else _progress,
-            object_pose=args.start_pose, resume=args.resume, trial_timeout_s=args.trial_timeout_s, record=args.record,
-            progress=progress,
-        )
-    except KeyboardInterrupt as stop:
-        done = f" after {stop.finished} of {stop.total} trials" if isinstance(stop, CampaignInterrupted) else ""
-        print(
-            f"kpam-bt eval: interrupted{done}; the finished trials are kept in {args.out_dir}. "
-            f"Continue with: {resume_command(args)}",
-            file=sys.stderr,
-        )
-        return 130
+def _trials(args: argparse.Namespace) -> int:
+    return DEFAULT_TRIALS if args.trials is None else args.trials
+
+
+def _out_dir(args: argparse.Namespace) -> str:
+    return args.out_dir or (PROTOCOL_OUT if args.protocol else DEFAULT_OUT)
+
+
+def check_arguments(args: argparse.Namespace) -> None:
+    """The options that do not go together (every problem at once, a UserInputError)."""
+    problems = []
+    if args.protocol:
+        fixed = f"--protocol {args.protocol} fixes the tasks, objects, starts and trials (see --dry-run)"
+        if args.task:
+            problems.append(f"TASK {args.task}: {fixed}; give no TASK")
+        for option, given in (("--trials", args.trials), ("--objects", args.objects_dir), ("--start-pose", args.start_pose)):
+            if given is not None:
+                problems.append(f"{option}: {fixed}; leave {option} out")
+    else:
+        if not args.task:
+            problems.append("TASK: missing (a shipped task name or a task file), unless --protocol is given")
+        if args.dry_run:
+            problems.append("--dry-run: only with --protocol (a plain campaign's trial i is seed i on test object i)")
+    if problems:
+        raise UserInputError(problems)
+
+
+def _dry_run(args: argparse.Namespace) -> int:
+    from kpam_bt.eval.protocol import PROTOCOLS, format_plan, trees_by_task
+
+    protocol = PROTOCOLS[args.protocol]
+    trees = trees_by_task(protocol, args.trees)
+    print("\n".join(format_plan(protocol, trees, _out_dir(args))))
+    print(f"perception: {', '.join(args.perception or ['learned'])} (each stage runs every trial)")
+    if args.json:
+        plan = [
+            {"task": part.task, "start_pose": part.start_pose, "trees": trees[part.task] or [part.task],
+             "trials": [{"seed": trial.seed, "object_index": trial.object_index} for trial in part.planned()]}
+            for part in protocol.parts
+        ]
+        print(json.dumps({"protocol": protocol.name, "parts": plan}))
+    return 0
+
+
+def _campaigns(args: argparse.Namespace, progress: bool) -> list[dict]:
+    """Run the campaign, or every campaign of the protocol; their summaries."""
+    on_result = None if progress else _progress
+    common = dict(
+        trees=args.trees, perception=args.perception, workers=args.workers, resume=args.resume,
+        trial_timeout_s=args.trial_timeout_s, record=args.record,
+    )
+    if not args.protocol:
+        return [run_campaign(
+            args.task, trials=_trials(args), objects_dir=args.objects_dir, out_dir=_out_dir(args),
+            object_pose=args.start_pose, on_result=on_result, progress=progress, **common,
+        )]
+    from kpam_bt.eval.protocol import PROTOCOLS, plan_protocol, run_protocol
+
+    protocol = PROTOCOLS[args.protocol]
+    plans = plan_protocol(protocol, out_dir=_out_dir(args), **common)
+    return run_protocol(protocol, plans, _out_dir(args), on_result=on_result, progress=progress)
+
+
+def _print_summary(summary: dict, out_dir: str) -> tuple[int, int]:
+    """The campaign's table; (trials the runner stopped, recordings)."""
     print(
         f"\n{summary['task']}, {summary['start_pose']} start: {summary['trials']} trials per tree and perception stage "
-        f"(results in {args.out_dir})"
+        f"(results in {out_dir})"
     )
     print(
-        "| tree | perception | success | by tag | recoveries fired (trials with any) "
+        "| tree | perception | success [Wilson 95 %] | by tag | recoveries fired (trials with any) "
         "| median keypoint error at perception [mm] | median trial [s] |\n|---|---|---|---|---|---|---|"
     )
     stopped, recordings = 0, 0
@@ -94,16 +155,49 @@ def main(args: argparse.Namespace) -> int:
         for tree, s in runs["trees"].items():
             tags = ", ".join(f"{tag} {v['successes']}/{v['trials']}" for tag, v in s["by_tag"].items()) or "-"
             recoveries = ", ".join(f"{name} x{count}" for name, count in s["recoveries"].items()) or "none"
+            median_s = "-" if s["median_trial_s"] is None else format(s["median_trial_s"], ".1f")
             print(
-                f"| {tree} | {label} | {s['successes']}/{s['trials']} | {tags} | {recoveries} "
-                f"({s['trials_with_recovery']}) | {_errors(s['median_keypoint_error_mm'])} | {s['median_trial_s']:.1f} |"
+                f"| {tree} | {label} | {s['successes']}/{s['trials']}{_interval(s['success_interval_95'])} | {tags} "
+                f"| {recoveries} ({s['trials_with_recovery']}) | {_errors(s['median_keypoint_error_mm'])} | {median_s} |"
             )
             stopped += s["failures"].get(CRASH, 0) + s["failures"].get(TRIAL_TIMEOUT, 0)
             recordings += len(s["recordings"])
+    return stopped, recordings
+
+
+def _interval(interval: list[float] | None) -> str:
+    return "" if interval is None else f" [{100 * interval[0]:.0f}, {100 * interval[1]:.0f}] %"
+
+
+def main(args: argparse.Namespace) -> int:
+    check_arguments(args)
+    if args.dry_run:
+        return _dry_run(args)
+    warning = check_workers(args.workers)
+    if warning:
+        print(f"kpam-bt eval: warning: {warning}", file=sys.stderr)
+    out_dir = _out_dir(args)
+    try:
+        summaries = _campaigns(args, progress=sys.stderr.isatty())
+    except KeyboardInterrupt as stop:
+        done = f" after {stop.finished} of {stop.total} trials" if isinstance(stop, CampaignInterrupted) else ""
+        print(
+            f"kpam-bt eval: interrupted{done}; the finished trials are kept in {out_dir}. "
+            f"Continue with: {resume_command(args)}",
+            file=sys.stderr,
+        )
+        return 130
+    stopped, recordings = 0, 0
+    for summary in summaries:
+        campaign_stopped, campaign_recordings = _print_summary(summary, out_dir)
+        stopped, recordings = stopped + campaign_stopped, recordings + campaign_recordings
     if stopped:
         print(f"{stopped} trials crashed or ran past --trial-timeout-s: their tracebacks are in the trials.jsonl files")
     if recordings:
-        print(f"{recordings} recordings (.rrd): listed per tree in the summary in {args.out_dir}")
+        print(f"{recordings} recordings (.rrd): listed per tree in the summary in {out_dir}")
+    from kpam_bt.eval.report import write_report
+
+    print(f"report: {write_report(out_dir)}")
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summaries[0] if not args.protocol else {"protocol": args.protocol, "campaigns": summaries}))
     return 0
