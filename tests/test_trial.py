@@ -69,7 +69,7 @@ def test_a_bad_start_pose_is_one_user_error_before_anything_is_built_or_written(
 def scripted_trial(spec):
     """Stands in for run_trial (module level: a worker process imports it): what the campaign hands a trial comes back."""
     return {
-        "object": Path(spec.object_dir).name, "start_pose": spec.object_pose, "success": True, "failure_reason": None,
+        "object": Path(spec.object_dir).name, "start_pose": spec.object_pose, "success": True, "failure_reason": None, "metrics": {},
         "recoveries": [], "perception": {"stage": spec.perception, "first": None, "reperceived": None},
         "timings": {"total_s": 1.0, "sim_time_s": 2.0},
     }
