@@ -100,10 +100,14 @@ class Recorder:
             self._partial.unlink(missing_ok=True)
 
     def close(self) -> None:
-        """Finish the file and move it to `path`."""
+        """Finish the file and move it to `path` (the hidden partial file is removed if that fails)."""
         self.stream.flush()
         self.stream.disconnect()
-        os.replace(self._partial, self.path)
+        try:
+            os.replace(self._partial, self.path)
+        except OSError:
+            self._partial.unlink(missing_ok=True)
+            raise
 
     def set_time(self, tick: int, sim_time_s: float) -> None:
         """Stamp what follows with the executive's tick and the simulated time."""
