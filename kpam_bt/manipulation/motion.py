@@ -1,6 +1,6 @@
 """Steppable motions: the contract between motion primitives, behaviour-tree skills and scripts.
 
-A `Motion` is advanced a bounded number of simulation steps at a time (`advance(max_steps)`
+A `Motion` is advanced a bounded number of control steps of the robot at a time (`advance(max_steps)`
 never blocks longer) and can be halted where it is (`stop()`). A skill advances one per tick;
 a script runs it to the end with `run_to_end`. Every motion reports a `MotionStatus`: RUNNING,
 DONE, FAILED with an `ErrorCode` and a reason, or STOPPED.
@@ -25,6 +25,7 @@ from kpam_bt.motion.execution import ExecutionState, TrajectoryExecution
 from kpam_bt.motion.gripper import Gripper
 from kpam_bt.motion.path_check import PathInCollision
 from kpam_bt.motion.planner import NoPathFound
+from kpam_bt.robot_interface import RobotInterface
 from kpam_bt.skills.codes import ErrorCode
 
 
@@ -155,16 +156,15 @@ class MotionSequence(Motion):
 class ExecutionMotion(Motion):
     """A joint trajectory being executed (`TrajectoryExecution`); optionally watching a held object.
 
-    With `held` (a gripper and the held body id), the grasp is checked after every step chunk and a
-    lost object stops the arm and fails the motion with GRASP_LOST. With `relax_when_done`, the arm
-    is held where it arrived rather than driven on to the trajectory's end: a motion that ends in
-    contact (the place line) stops short against what it touches, and pressing on towards the goal
-    would keep the object squeezed against it.
+    With `held` (the gripper holding it), the grasp is checked after every step chunk
+    (`Gripper.grasp_check`: finger opening and force) and a lost object stops the arm and fails the
+    motion with GRASP_LOST. With `relax_when_done`, the arm is held where it arrived rather than
+    driven on to the trajectory's end: a motion that ends in contact (the place line) stops short
+    against what it touches, and pressing on towards the goal would keep the object squeezed
+    against it. An external torque over its threshold fails the motion with COLLISION.
     """
 
-    def __init__(
-        self, execution: TrajectoryExecution, held: tuple[Gripper, int] | None = None, relax_when_done: bool = False
-    ):
+    def __init__(self, execution: TrajectoryExecution, held: Gripper | None = None, relax_when_done: bool = False):
         self.execution = execution
         self.held = held
         self.relax_when_done = relax_when_done
@@ -181,10 +181,9 @@ class ExecutionMotion(Motion):
         self._status = self._from_execution()
         if self._status.state is MotionState.DONE and self.relax_when_done:
             robot = self.execution.robot
-            robot.command_q(robot.q())
+            robot.command_joints(robot.joint_positions())
         if self.held is not None and self._status.state in (MotionState.RUNNING, MotionState.DONE):
-            gripper, body = self.held
-            check = gripper.grasp_check(body)
+            check = self.held.grasp_check()
             if not check.held:
                 self.execution.stop()
                 self._status = MotionStatus(MotionState.FAILED, ErrorCode.GRASP_LOST, f"the object left the gripper: {check.reason}")
@@ -204,9 +203,6 @@ class ExecutionMotion(Motion):
             return DONE
         if status.state is ExecutionState.STOPPED:
             return MotionStatus(MotionState.STOPPED, None, status.reason)
-        if status.contacts:
-            hits = ", ".join(f"{c.link} - {c.body} ({c.normal_force_N:.1f} N)" for c in status.contacts)
-            return MotionStatus(MotionState.FAILED, ErrorCode.COLLISION, f"{status.reason}: {hits}")
         code = ErrorCode.TIMEOUT if status.reason and "settle" in status.reason else ErrorCode.COLLISION
         return MotionStatus(MotionState.FAILED, code, status.reason)
 
@@ -235,16 +231,16 @@ class GripperMotion(Motion):
 
     def stop(self) -> MotionStatus:
         if not self._status.finished:
-            self.gripper.robot.command_gripper(self.gripper.width_m())
+            self.gripper.hold()
             self._status = MotionStatus(MotionState.STOPPED, None, "stopped")
         return self._status
 
 
 class Wait(Motion):
-    """Let the cell run for `steps` simulation steps (a released object settles), commanding nothing."""
+    """Let the robot run for `steps` control steps (a released object settles), commanding nothing new."""
 
-    def __init__(self, client: int, steps: int):
-        self.client = client
+    def __init__(self, robot: RobotInterface, steps: int):
+        self.robot = robot
         self.steps = steps
         self._taken = 0
         self._stopped = False
@@ -254,11 +250,9 @@ class Wait(Motion):
         return self._taken
 
     def advance(self, max_steps: int) -> MotionStatus:
-        import pybullet as p
-
         if not self._stopped:
             for _ in range(min(max_steps, self.steps - self._taken)):
-                p.stepSimulation(physicsClientId=self.client)
+                self.robot.step()
                 self._taken += 1
         return self._current()
 

@@ -1,27 +1,34 @@
-"""Running a joint trajectory in the pybullet cell a bounded number of steps at a time.
+"""Running a joint trajectory on the robot a bounded number of control steps at a time.
 
-A skill calls `advance(max_steps)` once per tick; each call steps the simulation at most
-max_steps times and returns at once, so the tree stays responsive and can pre-empt the motion
-with `stop()`. Every step commands pybullet's POSITION_CONTROL motors with the trajectory's
-position and velocity at the current sim time (velocity feed-forward), within the Panda's torque
-ratings, then checks tracking error and contacts. After the trajectory's end the arm is held at the
-final configuration until it settles within the goal tolerance.
+A skill calls `advance(max_steps)` once per tick; each call steps the robot at most max_steps
+times and returns at once, so the tree stays responsive and can pre-empt the motion with `stop()`.
+Every step commands the trajectory's position and velocity at the motion's time
+(`RobotInterface.command_joints`: the robot's joint controller tracks them within its torque
+ratings), lets one control period pass (`step()`), then reads what the robot senses: joint
+positions and velocities, and the external-torque estimate. Only that decides the outcome:
 
-The fingers are not commanded here: their motors keep whatever the gripper last commanded, so a
-held object stays gripped while the arm moves.
+- a joint further than `max_tracking_error_rad` from its reference fails the motion;
+- an external torque over its threshold (`kpam_bt.motion.collision_detector`) outside the part of
+  the motion where the plan expects contact fails it as a collision, naming the joint (a held
+  load's torques taken out first);
+- after the trajectory's end the arm is held at the final configuration until it settles within
+  the goal tolerance, or fails when it does not.
+
+The fingers are not commanded here: the hand keeps whatever the gripper last commanded, so a held
+object stays gripped while the arm moves.
 """
 
 from __future__ import annotations
 
 import enum
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
 
+from kpam_bt.motion.collision_detector import CollisionConfig, CollisionDetector, TorqueCollision
+from kpam_bt.motion.kinematics import panda_model
 from kpam_bt.motion.trajectory import JointTrajectory
-from kpam_bt.world.robot import ARM_JOINTS, Robot
+from kpam_bt.robot_interface import RobotInterface
 
 
 class ExecutionState(enum.Enum):
@@ -33,60 +40,53 @@ class ExecutionState(enum.Enum):
 
 @dataclass(frozen=True)
 class ExecutionConfig:
-    position_gain: float = 0.3  # pybullet's normalised Kp for POSITION_CONTROL
-    velocity_gain: float = 1.0  # pybullet's normalised Kd
     max_tracking_error_rad: float = 0.05  # any joint further than this from its reference fails the run
     goal_tolerance_rad: float = 2e-3  # every joint this close to the final configuration ...
     goal_velocity_tolerance_rad_s: float = 0.02  # ... and this slow counts as arrived
     settle_timeout_s: float = 1.5  # time allowed after the trajectory's end to arrive
-    contact_force_threshold_N: float = 0.5  # contact points pushing less than this are ignored
-
-
-@dataclass(frozen=True)
-class ContactReport:
-    """A contact that was not allowed: robot link (or 'held object') against a body, by name."""
-
-    link: str
-    body: str
-    normal_force_N: float
+    collision: CollisionConfig = CollisionConfig()
 
 
 @dataclass(frozen=True)
 class ExecutionStatus:
     state: ExecutionState
-    sim_time_s: float  # time since the execution started, on the simulation's clock
+    sim_time_s: float  # time since the execution started, on the robot's clock
     tracking_error_rad: float  # max over joints of |q - q_ref| at the last step
     reason: str | None = None  # why it failed or stopped
-    contacts: tuple[ContactReport, ...] = ()
+    collision: TorqueCollision | None = None  # the external torque that failed it
+    peak_torque_ratio: float = 0.0  # max so far of |tau_ext| / threshold, outside expected contact
+    peak_contact_ratio: float = 0.0  # the same inside the expected-contact window (where it does not fail)
 
 
 class TrajectoryExecution:
-    """One trajectory being executed on one robot; create a new one for every motion.
+    """One trajectory being executed on one robot; create a new one for every motion, when it starts.
 
-    ``allowed_contact_bodies`` are body ids the robot (and the held body) may touch (a grasped
-    object, the object being grasped); the held body always may. Any other contact of the robot,
-    including self contact, or of ``held_body`` with anything but the robot, fails the execution. ``body_names`` maps names to
-    body ids (a cell's ``bodies``) so failures name what was hit.
+    ``expected_contact=(f0, f1)``: the fractions of the trajectory's duration between which contact
+    is expected (time after its end counts as 1.0); there the external torque does not fail
+    the motion (the tracking-error limit still does). ``holding``: the hand holds an object of unknown
+    mass, identified from the external torques now, at the start (the arm must be at rest).
     """
 
     def __init__(
         self,
-        robot: Robot,
+        robot: RobotInterface,
         trajectory: JointTrajectory,
         config: ExecutionConfig = ExecutionConfig(),
-        allowed_contact_bodies: tuple[int, ...] = (),
-        held_body: int | None = None,
-        body_names: Mapping[str, int] | None = None,
+        *,
+        expected_contact: tuple[float, float] | None = None,
+        holding: bool = False,
     ):
         self.robot = robot
         self.trajectory = trajectory
         self.config = config
-        self._allowed = set(allowed_contact_bodies) | ({held_body} if held_body is not None else set())
-        self._held_body = held_body
-        self._names = {body: name for name, body in (body_names or {}).items()}
-        self._dt_s = float(p.getPhysicsEngineParameters(physicsClientId=robot.client)["fixedTimeStep"])
+        self.expected_contact = expected_contact
+        self._dt_s = robot.control_period_s
         self._steps = 0
-        offset = float(np.max(np.abs(self._joint_state()[0] - trajectory.q_start)))
+        q = robot.joint_positions()
+        self._detector = CollisionDetector(
+            panda_model(), config.collision, self._dt_s, holding=holding, q_start=q, tau_ext_start=robot.external_torques()
+        )
+        offset = float(np.max(np.abs(q - trajectory.q_start)))
         if offset > config.max_tracking_error_rad:
             self._status = ExecutionStatus(ExecutionState.FAILED, 0.0, offset, f"the trajectory starts {offset:.3f} rad away from the arm")
         else:
@@ -98,34 +98,42 @@ class TrajectoryExecution:
 
     @property
     def steps_taken(self) -> int:
-        """Simulation steps stepped so far."""
+        """Control steps stepped so far."""
         return self._steps
 
+    def contact_expected(self, t_s: float) -> bool:
+        """Whether the plan expects contact at time t_s of the motion."""
+        if self.expected_contact is None:
+            return False
+        duration = self.trajectory.duration_s
+        fraction = 1.0 if t_s >= duration else t_s / duration
+        return self.expected_contact[0] <= fraction <= self.expected_contact[1]
+
     def advance(self, max_steps: int) -> ExecutionStatus:
-        """Step the simulation up to max_steps times along the trajectory; never blocks longer."""
+        """Step the robot up to max_steps times along the trajectory; never blocks longer."""
         if self._status.state is not ExecutionState.RUNNING:
             return self._status
         for _ in range(max_steps):
             self._steps += 1
             t = self._steps * self._dt_s
             q_ref, qd_ref = self.trajectory.sample(t)
-            self._command(q_ref, qd_ref)
-            p.stepSimulation(physicsClientId=self.robot.client)
-            q, qd = self._joint_state()
+            self.robot.command_joints(q_ref, qd_ref)
+            self.robot.step()
+            q, qd = self.robot.joint_positions(), self.robot.joint_velocities()
             error = float(np.max(np.abs(q - q_ref)))
-            contacts = self._unexpected_contacts()
-            if contacts:
-                return self._halt(ExecutionState.FAILED, t, error, "unexpected contact", contacts)
+            collision = self._detector.update(t, q, qd, self.robot.external_torques(), self.contact_expected(t))
+            if collision is not None:
+                return self._halt(ExecutionState.FAILED, t, error, collision.describe(), collision)
             if error > self.config.max_tracking_error_rad:
                 return self._halt(ExecutionState.FAILED, t, error, f"tracking error {error:.3f} rad")
             if t >= self.trajectory.duration_s:
                 arrived = error <= self.config.goal_tolerance_rad and np.max(np.abs(qd)) <= self.config.goal_velocity_tolerance_rad_s
                 if arrived:
-                    self._status = ExecutionStatus(ExecutionState.DONE, t, error)
+                    self._status = self._status_now(ExecutionState.DONE, t, error)
                     return self._status
                 if t >= self.trajectory.duration_s + self.config.settle_timeout_s:
                     return self._halt(ExecutionState.FAILED, t, error, f"did not settle: error {error:.4f} rad")
-            self._status = ExecutionStatus(ExecutionState.RUNNING, t, error)
+            self._status = self._status_now(ExecutionState.RUNNING, t, error)
         return self._status
 
     def stop(self) -> ExecutionStatus:
@@ -135,44 +143,15 @@ class TrajectoryExecution:
         return self._status
 
     def _halt(
-        self, state: ExecutionState, t: float, error: float, reason: str, contacts: tuple[ContactReport, ...] = ()
+        self, state: ExecutionState, t: float, error: float, reason: str, collision: TorqueCollision | None = None
     ) -> ExecutionStatus:
-        q, _ = self._joint_state()
-        self._command(q, np.zeros_like(q))
-        self._status = ExecutionStatus(state, t, error, reason, contacts)
+        q = self.robot.joint_positions()
+        self.robot.command_joints(q, np.zeros_like(q))
+        self._status = self._status_now(state, t, error, reason, collision)
         return self._status
 
-    def _command(self, q: np.ndarray, qd: np.ndarray) -> None:
-        n = len(ARM_JOINTS)
-        p.setJointMotorControlArray(
-            self.robot.body,
-            ARM_JOINTS,
-            p.POSITION_CONTROL,
-            targetPositions=q.tolist(),
-            targetVelocities=qd.tolist(),
-            forces=list(self.robot.gains.arm_max_force_N),
-            positionGains=[self.config.position_gain] * n,
-            velocityGains=[self.config.velocity_gain] * n,
-            physicsClientId=self.robot.client,
-        )
-
-    def _joint_state(self) -> tuple[np.ndarray, np.ndarray]:
-        states = p.getJointStates(self.robot.body, ARM_JOINTS, physicsClientId=self.robot.client)
-        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
-
-    def _unexpected_contacts(self) -> tuple[ContactReport, ...]:
-        client, robot = self.robot.client, self.robot.body
-        reports = []
-        threshold = self.config.contact_force_threshold_N
-        for c in p.getContactPoints(bodyA=robot, physicsClientId=client):
-            if c[2] not in self._allowed and c[9] >= threshold:
-                other = "self:" + self.robot.link_names[c[4]] if c[2] == robot else self._name(c[2])
-                reports.append(ContactReport(self.robot.link_names[c[3]] if c[3] >= 0 else "base", other, c[9]))
-        if self._held_body is not None:
-            for c in p.getContactPoints(bodyA=self._held_body, physicsClientId=client):
-                if c[2] != robot and c[2] not in self._allowed and c[9] >= threshold:
-                    reports.append(ContactReport("held object", self._name(c[2]), c[9]))
-        return tuple(reports)
-
-    def _name(self, body: int) -> str:
-        return self._names.get(body, f"body {body}")
+    def _status_now(
+        self, state: ExecutionState, t: float, error: float, reason: str | None = None, collision: TorqueCollision | None = None
+    ) -> ExecutionStatus:
+        detector = self._detector
+        return ExecutionStatus(state, t, error, reason, collision, detector.peak_ratio, detector.peak_contact_ratio)

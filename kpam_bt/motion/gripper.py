@@ -1,19 +1,16 @@
-"""The Panda hand: open to a width, close with a force limit, run tick by tick; grasp detection.
+"""The Panda hand behind the robot interface: open to a width, close with a force limit, run tick by
+tick; grasp detection from what the hand senses.
 
-Each finger is a prismatic joint driven by a pybullet POSITION_CONTROL motor whose force is capped
-at the requested grip force, so closing on an object squeezes it with that force per finger and
-the motors keep squeezing while the arm moves (the arm's execution never commands the fingers).
+The hand is commanded through `RobotInterface.command_gripper(width, force)`: the fingers drive
+towards the opening, each pushing with at most the force, and keep pushing until the next command,
+so a closed hand keeps squeezing what it holds while the arm moves (the arm's execution never
+commands the fingers). Time passes only through `robot.step()`.
 
-The fingers stay symmetric through the gear constraint `Robot.load` adds (the URDF's mimic joint),
-and they do not collide with each other, so closing on nothing closes them fully.
-
-Opening first drops every contact point the fingers hold (`Robot.drop_finger_contacts`), so released
-fingers come away from the object instead of staying glued to it by anchored contacts pybullet kept
-from the grip.
-
-A grasp is detected from two measurements: the opening is neither fully closed nor at the width the
-hand was opened to (something stopped the fingers), and both finger links touch the object. A 3 mm
-mug wall squeezed with 40 N measures 2.7 mm.
+A grasp is detected, as a real hand reports it, from two measurements and nothing that names the
+body touched: the opening stopped between closed and the width the hand was opened to (something
+stopped the fingers), and the fingers still push with at least `min_force_fraction` of the force
+they close with (they press on something rather than resting at a target they reached). A 3 mm mug
+wall squeezed with 40 N measures 2.7 mm; fingers closed on nothing measure 0 mm and almost no force.
 """
 
 from __future__ import annotations
@@ -21,22 +18,22 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
 
 from kpam_bt.motion.execution import ExecutionState
-from kpam_bt.world.robot import FINGER_JOINTS, FINGER_MAX_OPENING_M, Robot
-
+from kpam_bt.motion.kinematics import FINGER_WIDTH_MAX_M
+from kpam_bt.robot_interface import RobotInterface
 
 @dataclass(frozen=True)
 class GripperConfig:
     close_force_N: float = 40.0  # per finger; the Panda hand grips with up to 70 N continuous
     open_force_N: float = 20.0  # per finger, when opening
-    still_speed_m_s: float = 0.001  # both fingers slower than this ...
+    still_speed_m_s: float = 0.001  # the opening changing slower than this ...
     still_steps: int = 12  # ... for this many consecutive steps: the fingers have stopped
     min_motion_s: float = 0.1  # not before this: fingers just commanded have not picked up speed yet
     timeout_s: float = 2.0  # a motion still going after this fails
     closed_width_m: float = 0.002  # narrower than this: closed on nothing
     blocked_margin_m: float = 0.004  # this much short of the commanded opening: something is in the way
+    min_force_fraction: float = 0.5  # of the closing force, still pushed by the fingers: they press on something
 
 
 @dataclass(frozen=True)
@@ -49,90 +46,92 @@ class GripperStatus:
 
 @dataclass(frozen=True)
 class GraspCheck:
-    """Whether `body` is held: the opening is between closed and open, and both fingers touch it."""
+    """Whether the hand holds something: stopped between closed and open, and pressing on it."""
 
     held: bool
-    width_m: float
-    left_contact: bool
-    right_contact: bool
+    width_m: float  # the opening now
+    force_N: float  # each finger's push now
     reason: str | None = None  # why not held
 
 
 class Gripper:
     """The hand of one robot. `open` / `close` start a motion; `advance` runs it in bounded chunks."""
 
-    def __init__(self, robot: Robot, config: GripperConfig = GripperConfig()):
+    def __init__(self, robot: RobotInterface, config: GripperConfig = GripperConfig()):
         self.robot = robot
         self.config = config
-        self._dt_s = float(p.getPhysicsEngineParameters(physicsClientId=robot.client)["fixedTimeStep"])
         self._opened_to_m = self.width_m()
+        self._closing_force_N: float | None = None  # the force of the last close; None when not closing
         self._start_motion()
 
     @property
     def steps_taken(self) -> int:
-        """Simulation steps stepped since the last open or close."""
+        """Control steps stepped since the last open, close or hold."""
         return self._steps
 
     def width_m(self) -> float:
         """The distance between the finger pads [m]."""
         return self.robot.gripper_width()
 
-    def open(self, width_m: float = 2 * FINGER_MAX_OPENING_M, force_N: float | None = None) -> None:
+    def open(self, width_m: float = FINGER_WIDTH_MAX_M, force_N: float | None = None) -> None:
         """Start opening (or closing) to width_m, 0 to 0.08 m, each finger pushing with at most force_N
         (default: the config's open force)."""
-        self._opened_to_m = float(np.clip(width_m, 0.0, 2 * FINGER_MAX_OPENING_M))
-        self.robot.drop_finger_contacts()
-        self.robot.command_gripper(self._opened_to_m, self.config.open_force_N if force_N is None else force_N)
-        self._start_motion()
+        self._opened_to_m = float(np.clip(width_m, 0.0, FINGER_WIDTH_MAX_M))
+        self._command(self._opened_to_m, self.config.open_force_N if force_N is None else force_N, closing=False)
 
     def hold(self) -> None:
         """Keep the fingers where they are now (no squeezing, no pushing), e.g. after opening was blocked."""
         self._opened_to_m = self.width_m()
-        self.robot.command_gripper(self._opened_to_m, self.config.open_force_N)
-        self._start_motion()
+        self._command(self._opened_to_m, self.config.open_force_N, closing=False)
 
     def close(self, force_N: float | None = None) -> None:
         """Start closing, each finger pushing with at most force_N (default: the config's)."""
-        self.robot.command_gripper(0.0, self.config.close_force_N if force_N is None else force_N)
-        self._start_motion()
+        self._command(0.0, self.config.close_force_N if force_N is None else force_N, closing=True)
 
     def advance(self, max_steps: int) -> GripperStatus:
-        """Step the simulation up to max_steps times; DONE once the fingers have stopped moving."""
+        """Step the robot up to max_steps times; DONE once the opening has stopped changing (what a
+        hand reports is its width: fingers held symmetric may still jitter together on a grip)."""
         if self._status.state is not ExecutionState.RUNNING:
             return self._status
+        dt_s = self.robot.control_period_s
         for _ in range(max_steps):
-            p.stepSimulation(physicsClientId=self.robot.client)
+            self.robot.step()
             self._steps += 1
-            t = self._steps * self._dt_s
-            speeds = [abs(s[1]) for s in p.getJointStates(self.robot.body, FINGER_JOINTS, physicsClientId=self.robot.client)]
-            self._still = self._still + 1 if max(speeds) < self.config.still_speed_m_s else 0
+            t = self._steps * dt_s
+            width = self.width_m()
+            self._still = self._still + 1 if abs(width - self._last_width_m) < self.config.still_speed_m_s * dt_s else 0
+            self._last_width_m = width
             if self._still >= self.config.still_steps and t >= self.config.min_motion_s:
-                self._status = GripperStatus(ExecutionState.DONE, self.width_m(), t)
+                self._status = GripperStatus(ExecutionState.DONE, width, t)
                 return self._status
             if t >= self.config.timeout_s:
-                self._status = GripperStatus(ExecutionState.FAILED, self.width_m(), t, "fingers still moving at timeout")
+                self._status = GripperStatus(ExecutionState.FAILED, width, t, "the opening still changing at timeout")
                 return self._status
-            self._status = GripperStatus(ExecutionState.RUNNING, self.width_m(), t)
+            self._status = GripperStatus(ExecutionState.RUNNING, width, t)
         return self._status
 
-    def grasp_check(self, body: int) -> GraspCheck:
-        """Is `body` held? Measured now: finger opening and finger-body contact points."""
-        width = self.width_m()
-        left, right = (
-            len(p.getContactPoints(self.robot.body, body, linkIndexA=finger, physicsClientId=self.robot.client)) > 0
-            for finger in FINGER_JOINTS
-        )
-        if width <= self.config.closed_width_m:
+    def grasp_check(self) -> GraspCheck:
+        """Does the hand hold something now? Measured: the finger opening and the fingers' force."""
+        width, force = self.width_m(), self.robot.gripper_force()
+        if self._closing_force_N is None:
+            reason = "the hand is not closed on anything (last commanded to open or hold)"
+        elif width <= self.config.closed_width_m:
             reason = f"fingers closed ({1000 * width:.1f} mm): nothing between them"
         elif width >= self._opened_to_m - self.config.blocked_margin_m:
             reason = f"fingers still open ({1000 * width:.1f} mm)"
-        elif not (left and right):
-            reason = "the object touches " + ("no finger" if not (left or right) else "only one finger")
+        elif force < self.config.min_force_fraction * self._closing_force_N:
+            reason = f"the fingers push with {force:.1f} N, under {self.config.min_force_fraction:.0%} of {self._closing_force_N:.0f} N: nothing to press on"
         else:
             reason = None
-        return GraspCheck(reason is None, width, left, right, reason)
+        return GraspCheck(reason is None, width, force, reason)
+
+    def _command(self, width_m: float, force_N: float, closing: bool) -> None:
+        self.robot.command_gripper(width_m, force_N)
+        self._closing_force_N = force_N if closing else None
+        self._start_motion()
 
     def _start_motion(self) -> None:
         self._steps = 0
         self._still = 0
+        self._last_width_m = self.width_m()
         self._status = GripperStatus(ExecutionState.RUNNING, self.width_m(), 0.0)

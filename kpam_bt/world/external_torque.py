@@ -2,11 +2,30 @@
 
 Franka's ``tau_ext_hat_filtered`` is the measured joint torque minus the torque the robot's
 dynamic model predicts for the motion it makes (gravity, inertia, Coriolis), low-pass filtered.
-Here the measured torque is what pybullet's joint motors applied during the last step
-(``appliedJointMotorTorque``) and the model is Pinocchio's inverse dynamics (RNEA) of the same
-URDF, with the acceleration differentiated from the joint velocities of consecutive steps. With
-nothing touching the arm, motors and model agree up to the acceleration's discretisation; a
-contact anywhere on the arm, the hand or what the hand holds shows as a difference.
+Here the measured torque is what pybullet's joint motors applied during a step
+(``appliedJointMotorTorque``) and the model is Pinocchio's inverse dynamics (RNEA).
+
+The model is the one pybullet simulates, read back from it (`identified_model`), as a real arm's
+model comes from identification rather than from its URDF. They differ: without
+``URDF_USE_INERTIA_FROM_FILE`` pybullet replaces each link's inertia tensor by one computed from
+its collision shape (the Panda URDF's placeholder 0.1 kg m^2 on every link becomes 0.0004 to 0.036),
+keeping the URDF's mass and centre of mass. pybullet also damps every link's motion with a force
+``-m v (k + k |v|)`` and a torque ``-I w (k + k |w|)`` at its centre of mass (``k`` = 0.04, the
+default linear and angular damping of a loaded URDF; Bullet's ``btMultiBody``), which the model
+adds as external forces. The URDF gives no joint damping or friction.
+
+Each step is evaluated as pybullet integrates it (semi-implicit Euler): the dynamics at the state
+before the step (q_k, dq_k) with the acceleration (dq_k+1 - dq_k) / dt, against the motor torque of
+that step. With nothing touching the arm the residual is then under 1e-8 N m (the model is the
+simulated one; `kpam_bt.motion.collision_bench` measures it); a contact anywhere on the arm, the
+hand or what the hand holds shows as a difference. A force F pushing on the arm at a point with
+Jacobian J reads ``-J^T F`` (the motors resist it; Franka's sign), a held load's weight reads as the
+torque that carries it.
+
+SIMULATOR ARTEFACT: pybullet holds a joint at its position limit with a constraint whose torque is
+not in ``appliedJointMotorTorque`` (a real Panda's controller keeps the arm off its limits). That
+torque acts on the joint's own row of the dynamics only, where it cannot be told from a contact, so
+a joint at (within `AT_LIMIT_RAD` of) a limit after a step reports no external torque for that step.
 """
 
 from __future__ import annotations
@@ -20,49 +39,134 @@ import pybullet as p
 from kpam_bt.motion.kinematics import PandaModel, panda_model
 from kpam_bt.world.robot import ARM_JOINTS, FINGER_JOINTS
 
+PYBULLET_LINK_DAMPING = 0.04  # pybullet's default linear and angular damping of every link of a loaded URDF
+AT_LIMIT_RAD = 1e-3  # a joint this close to a position limit, or past it, may be pushed by the limit
+
 
 @dataclass(frozen=True)
 class ExternalTorqueConfig:
-    filter_time_constant_s: float = 0.02  # first-order low-pass of the estimate (Franka's filtered estimate)
+    filter_time_constant_s: float = 0.01  # first-order low-pass of the estimate (Franka's filtered estimate)
+    link_damping: float = PYBULLET_LINK_DAMPING  # the simulator's link damping, modelled (0: not modelled)
+
+
+@dataclass(frozen=True)
+class _LinkDynamics:
+    """One pybullet link as the identified model sees it: its Pinocchio joint and inertia there."""
+
+    joint: int  # Pinocchio joint the link is rigidly attached to
+    X_JC: pin.SE3  # the link's centre-of-mass frame (pybullet's inertial frame) in that joint's frame
+    mass_kg: float
+    inertia_diagonal: np.ndarray  # (3,) [kg m^2], in the inertial frame
+
+
+def _simulated_links(client: int, body: int, model: pin.Model) -> list[_LinkDynamics]:
+    links = []
+    for link in range(p.getNumJoints(body, physicsClientId=client)):
+        name = p.getJointInfo(body, link, physicsClientId=client)[12].decode()
+        mass, _, inertia, position, quat = p.getDynamicsInfo(body, link, physicsClientId=client)[:5]
+        if mass <= 0.0:
+            continue
+        frame = model.frames[model.getFrameId(name, pin.FrameType.BODY)]
+        X_LC = pin.XYZQUATToSE3(np.array([*position, *quat]))
+        links.append(_LinkDynamics(frame.parentJoint, frame.placement * X_LC, float(mass), np.array(inertia, dtype=float)))
+    return links
+
+
+def identified_model(client: int, body: int, model: PandaModel | None = None) -> pin.Model:
+    """A copy of the Panda's Pinocchio model with the masses, centres of mass and inertia tensors
+    (and the gravity) that pybullet simulates for `body`; links welded to one joint are summed."""
+    base = (panda_model() if model is None else model).model
+    identified = pin.Model(base)
+    for joint in range(1, identified.njoints):
+        identified.inertias[joint] = pin.Inertia.Zero()
+    for link in _simulated_links(client, body, base):
+        inertia_C = pin.Inertia(link.mass_kg, np.zeros(3), np.diag(link.inertia_diagonal))
+        identified.inertias[link.joint] = identified.inertias[link.joint] + link.X_JC.act(inertia_C)
+    gravity = p.getPhysicsEngineParameters(physicsClientId=client)
+    identified.gravity = pin.Motion(
+        np.array([gravity["gravityAccelerationX"], gravity["gravityAccelerationY"], gravity["gravityAccelerationZ"], 0.0, 0.0, 0.0])
+    )
+    return identified
 
 
 class ExternalTorqueEstimator:
-    """Tracks one pybullet Panda body; call `update()` after every physics step."""
+    """Tracks one pybullet Panda body; call `before_step()` and `after_step()` around every physics step."""
 
-    def __init__(self, client: int, body: int, dt_s: float, config: ExternalTorqueConfig = ExternalTorqueConfig(),
-                 model: PandaModel | None = None):
+    def __init__(
+        self, client: int, body: int, dt_s: float, config: ExternalTorqueConfig = ExternalTorqueConfig(), model: PandaModel | None = None
+    ):
         self.client, self.body, self.dt_s, self.config = client, body, dt_s, config
-        self.model = panda_model() if model is None else model
-        self._data = self.model.model.createData()
+        panda = panda_model() if model is None else model
+        self.model = identified_model(client, body, panda)
+        self._data = self.model.createData()
+        links = _simulated_links(client, body, panda.model)
+        self._link_joint = np.array([link.joint for link in links])
+        self._link_mass = np.array([link.mass_kg for link in links])
+        self._link_inertia = np.array([link.inertia_diagonal for link in links])
+        self._C_from_J = np.array([link.X_JC.inverse().action for link in links])  # twists, joint frame to inertial frame
+        self._J_from_C = np.array([link.X_JC.dualAction for link in links])  # wrenches, inertial frame to joint frame
+        self._sum_to_joints = np.zeros((self.model.njoints, len(links)))
+        self._sum_to_joints[self._link_joint, np.arange(len(links))] = 1.0
+        self._fext = pin.StdVec_Force([pin.Force.Zero() for _ in range(self.model.njoints)])
         self._joints = (*ARM_JOINTS, *FINGER_JOINTS)
-        self._v_index = np.array([self.model.model.idx_vs[j] for j in (*self.model.arm_joint_ids, *self.model.finger_joint_ids)])
-        self._q_index = np.array([self.model.model.idx_qs[j] for j in (*self.model.arm_joint_ids, *self.model.finger_joint_ids)])
-        self._dq_previous: np.ndarray | None = None
+        info = [p.getJointInfo(body, j, physicsClientId=client) for j in ARM_JOINTS]
+        self._lower, self._upper = np.array([row[8] for row in info]), np.array([row[9] for row in info])
+        joint_ids = (*panda.arm_joint_ids, *panda.finger_joint_ids)
+        self._q_index = np.array([self.model.idx_qs[j] for j in joint_ids])
+        self._v_index = np.array([self.model.idx_vs[j] for j in joint_ids])
+        self._before: tuple[np.ndarray, np.ndarray] | None = None
         self._tau_ext = np.zeros(len(ARM_JOINTS))
 
-    def reset(self) -> None:
-        """Forget the velocity history (after a teleport of the arm)."""
-        self._dq_previous = None
-        self._tau_ext = np.zeros(len(ARM_JOINTS))
-
-    def update(self) -> np.ndarray:
-        """The filtered estimate after the step just taken (7,) [N m]."""
+    def before_step(self) -> None:
+        """Note the joint state the coming step starts from."""
         states = p.getJointStates(self.body, self._joints, physicsClientId=self.client)
-        q = np.array([s[0] for s in states])
-        dq = np.array([s[1] for s in states])
-        tau_measured = np.array([s[3] for s in states[: len(ARM_JOINTS)]])
-        if self._dq_previous is None:
-            self._dq_previous = dq
+        self._before = (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+
+    def after_step(self) -> np.ndarray:
+        """The filtered estimate after the step just taken (7,) [N m]."""
+        if self._before is None:
             return self._tau_ext
-        ddq = (dq - self._dq_previous) / self.dt_s
-        self._dq_previous = dq
-        nq, nv = self.model.model.nq, self.model.model.nv
-        q_full, dq_full, ddq_full = np.zeros(nq), np.zeros(nv), np.zeros(nv)
-        q_full[self._q_index], dq_full[self._v_index], ddq_full[self._v_index] = q, dq, ddq
-        tau_model = pin.rnea(self.model.model, self._data, q_full, dq_full, ddq_full)[self._v_index[: len(ARM_JOINTS)]]
+        q, dq = self._before
+        self._before = None
+        states = p.getJointStates(self.body, self._joints, physicsClientId=self.client)
+        n = len(ARM_JOINTS)
+        q_arm_after = np.array([s[0] for s in states[:n]])
+        dq_after = np.array([s[1] for s in states])
+        tau_motor = np.array([s[3] for s in states[:n]])
+        tau_raw = tau_motor - self._model_torques(q, dq, (dq_after - dq) / self.dt_s)
+        tau_raw[(q_arm_after <= self._lower + AT_LIMIT_RAD) | (q_arm_after >= self._upper - AT_LIMIT_RAD)] = 0.0
         alpha = self.dt_s / (self.dt_s + self.config.filter_time_constant_s)
-        self._tau_ext = self._tau_ext + alpha * ((tau_measured - tau_model) - self._tau_ext)
+        self._tau_ext = self._tau_ext + alpha * (tau_raw - self._tau_ext)
         return self._tau_ext
 
+    def _model_torques(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
+        """The arm torques (7,) [N m] the simulated dynamics need for (q, dq, ddq) of arm and fingers (9,)."""
+        q_full, dq_full, ddq_full = np.zeros(self.model.nq), np.zeros(self.model.nv), np.zeros(self.model.nv)
+        q_full[self._q_index], dq_full[self._v_index], ddq_full[self._v_index] = q, dq, ddq
+        fext = self._damping_forces(q_full, dq_full)
+        tau = pin.rnea(self.model, self._data, q_full, dq_full, ddq_full, fext)
+        return tau[self._v_index[: len(ARM_JOINTS)]]
+
+    def _damping_forces(self, q: np.ndarray, dq: np.ndarray) -> pin.StdVec_Force:
+        """pybullet's link damping as external forces on the model's joints (in their frames)."""
+        k = self.config.link_damping
+        if k > 0.0:
+            pin.forwardKinematics(self.model, self._data, q, dq)
+            v_J = np.array([v.vector for v in self._data.v])
+            v_C = (self._C_from_J @ v_J[self._link_joint][:, :, None])[:, :, 0]  # each link's twist at its centre of mass
+            speed, spin = v_C[:, :3], v_C[:, 3:]
+            f_C = np.hstack(
+                [
+                    -self._link_mass[:, None] * speed * (k + k * np.linalg.norm(speed, axis=1))[:, None],
+                    -self._link_inertia * spin * (k + k * np.linalg.norm(spin, axis=1))[:, None],
+                ]
+            )
+            f_J = self._sum_to_joints @ (self._J_from_C @ f_C[:, :, None])[:, :, 0]
+            for force, vector in zip(self._fext, f_J):
+                force.vector = vector
+        return self._fext
+
     def tau_ext(self) -> np.ndarray:
+        """The filtered estimate (7,) [N m]."""
         return self._tau_ext.copy()
+

@@ -11,6 +11,12 @@ Simulator artefacts worked around here, named as such:
 
 - `release_finger_anchors`: pybullet's anchored finger contacts glue opening fingers to what they
   held (see `Robot.drop_finger_contacts`); opening the hand drops them first.
+- the external-torque estimate (`kpam_bt.world.external_torque`) uses the dynamics pybullet really
+  simulates (its inertias, its link damping), read back from it, and reports nothing for a joint
+  held at its position limit, whose constraint torque pybullet does not report.
+
+The estimate is updated by `step()` only: steps the cell takes otherwise (the runner settling the
+scene) leave it as it was.
 """
 
 from __future__ import annotations
@@ -68,8 +74,9 @@ class SimRobot:
         return self._cell.sim_time_s
 
     def step(self) -> None:
+        self._torques.before_step()
         self._cell.step()
-        self._torques.update()
+        self._torques.after_step()
 
     def joint_positions(self) -> np.ndarray:
         return self._robot.q()
