@@ -27,7 +27,7 @@ TRUTH_READERS = ("kpam_bt.world", "kpam_bt.eval", "kpam_bt.viz")
 
 
 class LiveClientAudit:
-    """Wraps every pybullet function; records calls on the live cells' clients from other kpam_bt modules."""
+    """Wraps every pybullet function; records calls on the live cells' clients from any module but the truth readers."""
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch):
         self.live_clients: set[int] = set()
@@ -43,7 +43,7 @@ class LiveClientAudit:
         monkeypatch.setattr(Cell, "build", classmethod(audited_build))
         for name in dir(pybullet):
             function = getattr(pybullet, name)
-            if callable(function) and not isinstance(function, type) and not name.startswith("_"):
+            if callable(function) and not isinstance(function, type) and not name.startswith("_") and name != "connect":
                 monkeypatch.setattr(pybullet, name, self._wrap(name, function))
 
     def _wrap(self, name, function):
@@ -53,7 +53,7 @@ class LiveClientAudit:
             if client in self.live_clients:
                 self.calls += 1
                 caller = sys._getframe(1).f_globals.get("__name__", "?")
-                if caller.startswith("kpam_bt") and not caller.startswith(TRUTH_READERS):
+                if not caller.startswith(TRUTH_READERS):
                     self.violations.append(f"{caller} called pybullet.{name} on the live cell")
             return function(*args, **kwargs)
 
