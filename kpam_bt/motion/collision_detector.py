@@ -8,7 +8,7 @@ contact force times a lever: a push on the hand reaches joints 1, 3 and 4 over a
 2.5 and 1.5 N m answer to a push of about 20 N on the hand (median 11 N, 90 % of poses and
 directions under 16 N; on the wrist 13 and 22 N; at the elbow, close to the joint axes, 23 and
 48 N). The simulated estimate is exact without contact (`kpam_bt.world.external_torque`), so what
-sets the floor is a held load: its torques left after compensation reached 1.2 N m (0.34 of the
+sets the floor is a held load: its torques left after compensation reached 1.2 N m (0.30 of the
 thresholds) over 99 normal motions holding a mug (`kpam_bt.motion.collision_bench` measures both).
 
 Two things a plan knows change the test:
@@ -17,7 +17,7 @@ Two things a plan knows change the test:
   an object to grasp, placing it, an object leaving the table on lift, the hand brushing a
   released object on retreat), the external torque does not fail the motion; the execution's
   tracking-error limit still does. Measured: a place line ending 2 cm past touching the table
-  presses with up to 45 N m on joint 4 and 14 N m on joint 6, so a threshold that lets places pass
+  presses with up to 38 N m on joint 2 and 13 N m on joint 6, so a threshold that lets places pass
   would be near or past the joints' torque ratings (87 and 12 N m) and guard nothing. The peak in
   the window is still reported (`peak_contact_ratio`, against the normal thresholds).
 - **A held load.** Holding an object of unknown mass adds its weight (and its inertia) to the
@@ -25,7 +25,7 @@ Two things a plan knows change the test:
   the flange to the static estimate at the start of the motion, and its predicted torque (gravity
   and inertia, by Pinocchio) is subtracted along the path. `load_compensation="start_bias"`
   instead subtracts the estimate at the start, unchanged: over the same motions it left up to
-  3.5 N m (joint 2, the load's gravity torque changing with the arm's reach; 0.83 of the
+  3.4 N m (joint 2, the load's gravity torque changing with the arm's reach; 0.81 of the
   thresholds) where the point mass left 1.2 N m. The arm must be at rest, the load hanging free,
   when a motion starts.
 """

@@ -27,8 +27,8 @@ from kpam_bt.robot_interface import RobotInterface
 class GripperConfig:
     close_force_N: float = 40.0  # per finger; the Panda hand grips with up to 70 N continuous
     open_force_N: float = 20.0  # per finger, when opening
-    still_speed_m_s: float = 0.001  # the opening changing slower than this ...
-    still_steps: int = 12  # ... for this many consecutive steps: the fingers have stopped
+    still_speed_m_s: float = 0.001  # the opening changing slower than this on average ...
+    still_steps: int = 12  # ... over this many steps (its range within them): the fingers have stopped
     min_motion_s: float = 0.1  # not before this: fingers just commanded have not picked up speed yet
     timeout_s: float = 2.0  # a motion still going after this fails
     closed_width_m: float = 0.002  # narrower than this: closed on nothing
@@ -90,7 +90,7 @@ class Gripper:
 
     def advance(self, max_steps: int) -> GripperStatus:
         """Step the robot up to max_steps times; DONE once the opening has stopped changing (what a
-        hand reports is its width: fingers held symmetric may still jitter together on a grip)."""
+        hand reports is its width; fingers squeezing a grip jitter by micrometres from step to step)."""
         if self._status.state is not ExecutionState.RUNNING:
             return self._status
         dt_s = self.robot.control_period_s
@@ -99,9 +99,11 @@ class Gripper:
             self._steps += 1
             t = self._steps * dt_s
             width = self.width_m()
-            self._still = self._still + 1 if abs(width - self._last_width_m) < self.config.still_speed_m_s * dt_s else 0
-            self._last_width_m = width
-            if self._still >= self.config.still_steps and t >= self.config.min_motion_s:
+            self._widths = [*self._widths[-self.config.still_steps :], width]
+            spread_m = max(self._widths) - min(self._widths)
+            window_s = self.config.still_steps * dt_s
+            still = len(self._widths) > self.config.still_steps and spread_m < self.config.still_speed_m_s * window_s
+            if still and t >= self.config.min_motion_s:
                 self._status = GripperStatus(ExecutionState.DONE, width, t)
                 return self._status
             if t >= self.config.timeout_s:
@@ -120,7 +122,8 @@ class Gripper:
         elif width >= self._opened_to_m - self.config.blocked_margin_m:
             reason = f"fingers still open ({1000 * width:.1f} mm)"
         elif force < self.config.min_force_fraction * self._closing_force_N:
-            reason = f"the fingers push with {force:.1f} N, under {self.config.min_force_fraction:.0%} of {self._closing_force_N:.0f} N: nothing to press on"
+            fraction = self.config.min_force_fraction
+            reason = f"the fingers push with {force:.1f} N, under {fraction:.0%} of {self._closing_force_N:.0f} N: nothing to press on"
         else:
             reason = None
         return GraspCheck(reason is None, width, force, reason)
@@ -132,6 +135,5 @@ class Gripper:
 
     def _start_motion(self) -> None:
         self._steps = 0
-        self._still = 0
-        self._last_width_m = self.width_m()
+        self._widths: list[float] = []  # the opening at the last still_steps + 1 steps
         self._status = GripperStatus(ExecutionState.RUNNING, self.width_m(), 0.0)
