@@ -11,6 +11,7 @@ BENCHMARKS = {
     "cell": "kpam_bt.world.bench",
     "trial": "kpam_bt.eval.bench",
     "perception": "kpam_bt.perception.bench",
+    "collision": "kpam_bt.eval.collision_bench",
 }
 
 

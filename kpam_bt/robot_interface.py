@@ -75,7 +75,8 @@ class RobotInterface(Protocol):
 
     def external_torques(self) -> np.ndarray:
         """The estimated external joint torques (7,) [N m]: measured minus the model's (gravity,
-        inertia, Coriolis). Contact with anything, including what the hand holds, shows here."""
+        inertia, Coriolis), as Franka reports them: a push F on the arm reads -J^T F. Contact with
+        anything, including what the hand holds, shows here."""
         ...
 
     def link_boxes(self) -> list[Part]:

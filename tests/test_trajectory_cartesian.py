@@ -12,6 +12,7 @@ from kpam_bt.motion.kinematics import TOOL_FRAME, X_HT, panda_model
 from kpam_bt.motion.trajectory import panda_speed_limits, trajectory_along_path
 from kpam_bt.transforms import make_X
 from kpam_bt.world.cell import Cell
+from kpam_bt.world.sim_robot import SimRobot
 
 
 def _distance_to_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -47,7 +48,7 @@ def test_a_straight_line_is_followed_in_the_simulator():
         length_m = np.linalg.norm(X_goal[:3, 3] - X_start[:3, 3])
         assert len(path.q) == 1 + np.ceil(length_m / 0.005)  # 5 mm steps
         trajectory = trajectory_along_path(path.q, panda_speed_limits(), 0.5)
-        execution = TrajectoryExecution(robot, trajectory, body_names=cell.bodies)
+        execution = TrajectoryExecution(SimRobot(cell), trajectory)
         worst_m = 0.0
         while execution.advance(8).state is ExecutionState.RUNNING:
             p_WT = (robot.X_WHand() @ X_HT)[:3, 3]

@@ -9,7 +9,7 @@ contact force times a lever: a push on the hand reaches joints 1, 3 and 4 over a
 directions under 16 N; on the wrist 13 and 22 N; at the elbow, close to the joint axes, 23 and
 48 N). The simulated estimate is exact without contact (`kpam_bt.world.external_torque`), so what
 sets the floor is a held load: its torques left after compensation reached 1.2 N m (0.30 of the
-thresholds) over 99 normal motions holding a mug (`kpam_bt.motion.collision_bench` measures both).
+thresholds) over 99 normal motions holding a mug (`kpam_bt.eval.collision_bench` measures both).
 
 Two things a plan knows change the test:
 

@@ -17,7 +17,7 @@ adds as external forces. The URDF gives no joint damping or friction.
 Each step is evaluated as pybullet integrates it (semi-implicit Euler): the dynamics at the state
 before the step (q_k, dq_k) with the acceleration (dq_k+1 - dq_k) / dt, against the motor torque of
 that step. With nothing touching the arm the residual is then under 1e-8 N m (the model is the
-simulated one; `kpam_bt.motion.collision_bench` measures it); a contact anywhere on the arm, the
+simulated one; `kpam_bt.eval.collision_bench` measures it); a contact anywhere on the arm, the
 hand or what the hand holds shows as a difference. A force F pushing on the arm at a point with
 Jacobian J reads ``-J^T F`` (the motors resist it; Franka's sign), a held load's weight reads as the
 torque that carries it.
