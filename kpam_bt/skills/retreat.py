@@ -105,7 +105,9 @@ class Retreat(MotionSkill):
         return MotionSequence("retreat", (*stages, ("home", lambda: free_motion(self.toolbox, np.array(HOME_Q), "home"))))
 
     def retry(self, failure: Any) -> Any:
-        if self.motion.steps_taken > 0 or failure.code is not ErrorCode.UNREACHABLE:
+        # UNREACHABLE is a line that could not be planned (nothing moved in that stage): the next plan
+        # starts from wherever the lines before it left the hand.
+        if failure.code is not ErrorCode.UNREACHABLE:
             return None
         return self._next_motion()
 
