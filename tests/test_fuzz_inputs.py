@@ -100,6 +100,16 @@ def mutated(draw, document: Any) -> Any:
     return document
 
 
+def _damaged(draw, data: bytes, how: str, max_inserted: int) -> bytes:
+    """`data` with up to `max_inserted` random bytes inserted ("insert"), cut short ("truncate"), or as it is."""
+    if how == "insert":
+        at = draw(st.integers(0, len(data)))
+        return data[:at] + draw(st.binary(min_size=1, max_size=max_inserted)) + data[at:]
+    if how == "truncate":
+        return data[: draw(st.integers(0, len(data)))]
+    return data
+
+
 @st.composite
 def encoded(draw, document: Any, as_json: bool) -> bytes:
     """The document as JSON or YAML bytes, sometimes re-encoded or with bytes corrupted."""
@@ -107,13 +117,7 @@ def encoded(draw, document: Any, as_json: bool) -> bytes:
     how = draw(st.sampled_from(["utf-8"] * 6 + ["utf-16", "latin-1", "insert", "truncate"]))
     if how in ("utf-16", "latin-1"):
         return (text + "é").encode(how, errors="replace")
-    data = text.encode()
-    if how == "insert":
-        at = draw(st.integers(0, len(data)))
-        return data[:at] + draw(st.binary(min_size=1, max_size=4)) + data[at:]
-    if how == "truncate":
-        return data[: draw(st.integers(0, len(data)))]
-    return data
+    return _damaged(draw, text.encode(), how, max_inserted=4)
 
 
 def files_in(folder: Path) -> dict[Path, bytes]:
@@ -259,12 +263,7 @@ def mesh_bytes(draw, original: bytes) -> bytes:
     data = ("\n".join(lines) + "\n").encode()
     if how == "binary":
         return draw(st.binary(min_size=1, max_size=200))
-    if how == "insert":
-        at = draw(st.integers(0, len(data)))
-        return data[:at] + draw(st.binary(min_size=1, max_size=8)) + data[at:]
-    if how == "truncate":
-        return data[: draw(st.integers(0, len(data)))]
-    return data
+    return _damaged(draw, data, how, max_inserted=8)
 
 
 @FUZZ

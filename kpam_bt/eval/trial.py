@@ -227,10 +227,8 @@ def _execution_error(action: Any, log: Sequence[Any], captures: CaptureLog, cell
     X_WO_planned = None if first is None else captures.X_WO_before(first.sim_time_s)
     if action is None or X_WO_planned is None:
         return {}
-    keypoints_O = cell.asset.keypoints_O
-    planned_from_W = {name: transform_points(X_WO_planned, p_O) for name, p_O in keypoints_O.items()}
-    final_W = {name: transform_points(cell.X_WO(), p_O) for name, p_O in keypoints_O.items()}
-    return execution_error(action.T_action, planned_from_W, final_W)
+    planned_from_W = {name: transform_points(X_WO_planned, p_O) for name, p_O in cell.asset.keypoints_O.items()}
+    return execution_error(action.T_action, planned_from_W, ground_truth_keypoints(cell)())
 
 
 class _TickRecorder:
