@@ -138,13 +138,33 @@ class CampaignInterrupted(KeyboardInterrupt):
         self.finished, self.total = finished, total
 
 
+_TRIALS_IN_THIS_PROCESS = 0
+
+
+def resident_memory_mb() -> float:
+    """This process's resident set size now [MiB] (Linux /proc; the peak from getrusage elsewhere)."""
+    try:
+        with open("/proc/self/statm", encoding="ascii") as statm:
+            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def _run(spec: TrialSpec) -> dict[str, Any]:
+    """Run one trial in this worker process; its JSON gains ``worker``: ``{"pid", "trial", "rss_mb"}`` (the how-manyth
+    trial of this process, from 1, and its resident memory after the trial), which the soak reads for leaks."""
     from kpam_bt.eval.trial import run_trial
 
-    return run_trial(
+    global _TRIALS_IN_THIS_PROCESS
+    result = run_trial(
         spec.task, spec.seed, tree=spec.tree, object_dir=spec.object_dir, perception=spec.perception,
         object_pose=spec.object_pose, tree_options=spec.tree_options, rerun_path=spec.rerun_path,
     ).as_dict()
+    _TRIALS_IN_THIS_PROCESS += 1
+    result["worker"] = {"pid": os.getpid(), "trial": _TRIALS_IN_THIS_PROCESS, "rss_mb": round(resident_memory_mb(), 1)}
+    return result
 
 
 # ---- inputs -------------------------------------------------------------------------------------------------------
