@@ -19,7 +19,7 @@ from kpam_bt.errors import UserInputError
 TASKS_HELP = "a shipped task name (mug_on_shelf, mug_on_rack, shoe_on_rack) or a task YAML file"
 PERCEPTION_STAGES = ("learned", "oracle")
 START_POSES = ("upright", "lying", "any")  # kpam_bt.world.cell.OBJECT_POSES, not imported here (pybullet)
-PROTOCOLS = ("paper",)  # kpam_bt.eval.protocol.PROTOCOLS, not imported here
+PROTOCOLS = ("paper", "soak")  # kpam_bt.eval.protocol.PROTOCOLS, not imported here
 START_POSE_HELP = "how the object starts on the table (default: the task's own scene.object_pose)"
 PERCEPTION_HELP = (
     "learned: the shipped segmentation and keypoint networks (default); oracle: an ablation that READS GROUND-TRUTH "
@@ -66,13 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser("eval", help="run a campaign of trials and report success rates (writes report.html)")
     evaluate.add_argument("task", nargs="?", help=TASKS_HELP + " (none with --protocol)")
-    evaluate.add_argument("--protocol", choices=PROTOCOLS, help="paper: the kPAM paper's evaluation on test-split objects (shoe_on_rack 20 x 5, mug_on_shelf 40 x (2 upright + 2 lying), mug_on_rack 30 x 5 with 5 small mugs), one campaign folder per task under --out (default runs/paper); see --dry-run")
+    evaluate.add_argument("--protocol", choices=PROTOCOLS, help="paper: the kPAM paper's evaluation on test-split objects (shoe_on_rack 20 x 5, mug_on_shelf 40 x (2 upright + 2 lying), mug_on_rack 30 x 5 with 5 small mugs); soak: 500 trials over the three tasks in one pool (check with `kpam-bt soak DIR`); one campaign folder per task under --out (default runs/PROTOCOL); see --dry-run")
     evaluate.add_argument("--dry-run", action="store_true", help="with --protocol: print the trial plan (tasks, starts, objects, seeds) and run nothing")
     evaluate.add_argument("--trials", type=int, help="trials per tree and stage: trial i is seed i on test object i (default 20; not with --protocol)")
     evaluate.add_argument("--workers", type=int, default=1, help="worker processes, each running one trial at a time")
     evaluate.add_argument("--tree", action="append", dest="trees", help="a tree to evaluate (repeatable); with --protocol, each runs on the task it is made for")
     evaluate.add_argument("--objects", dest="objects_dir", help="a folder of object asset directories")
-    evaluate.add_argument("--out", dest="out_dir", help="the results folder (never overwritten; default runs/eval, with --protocol runs/paper)")
+    evaluate.add_argument("--out", dest="out_dir", help="the results folder (never overwritten; default runs/eval, with --protocol runs/PROTOCOL)")
     evaluate.add_argument("--json", action="store_true")
     evaluate.add_argument("--perception", choices=PERCEPTION_STAGES, action="append", dest="perception", help=PERCEPTION_HELP + " (repeatable: stages side by side)")
     evaluate.add_argument("--start-pose", choices=START_POSES, help=START_POSE_HELP)
@@ -85,6 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("folder", help="a folder kpam-bt eval wrote (its campaigns, and those in the folders directly under it)")
     report.add_argument("--out", dest="out_path", help="the page to write (default: FOLDER/report.html)")
     report.set_defaults(run=_handler("kpam_bt.eval.report_cmd:main"))
+
+    soak = commands.add_parser("soak", help="the reliability figures of a `kpam-bt eval --protocol soak` run: crashes, hangs, memory, rerun")
+    soak.add_argument("folder", help="the folder of a protocol run (kpam-bt eval --protocol soak --out DIR)")
+    soak.add_argument("--against", help="the same protocol run again: the same seeds must give the same results")
+    soak.add_argument("--json", action="store_true")
+    soak.set_defaults(run=_handler("kpam_bt.eval.soak:main"))
 
     solve = commands.add_parser("solve", help="solve a kPAM spec for T_action given world-frame keypoints")
     solve.add_argument("spec", help="a task file (its kpam part is used) or a bare kPAM spec")

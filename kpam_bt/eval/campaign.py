@@ -611,7 +611,7 @@ def _start_ignoring_ctrl_c(process: Any) -> None:
         signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
 
 
-class _TrialPool:
+class TrialPool:
     """Up to `size` spawned worker processes, one trial each at a time. A trial past `timeout_s` has its worker
     killed; a worker that is killed or dies is replaced by a fresh one for the next trial."""
 
@@ -622,7 +622,7 @@ class _TrialPool:
         self.scratch = Path(tempfile.mkdtemp(prefix="kpam_bt_campaign_"))
         self.spawned = 0
 
-    def __enter__(self) -> _TrialPool:
+    def __enter__(self) -> TrialPool:
         return self
 
     def __exit__(self, exc_type: type | None, *rest: object) -> None:
@@ -702,6 +702,11 @@ class _TrialPool:
                     outcome = _Outcome("timeout" if worker.started_s is not None else "unstarted", None, worker.elapsed_s())
                     worker.kill()
                     return self._end(worker, replace(outcome, traceback=worker.dumped()), kill=True)
+
+
+def open_pool(size: int, timeout_s: float) -> TrialPool:
+    """A pool of `size` worker processes running `_run`, each trial limited to `timeout_s` (a context manager)."""
+    return TrialPool(size, _run, timeout_s)
 
 
 def runner_failure(task_name: str, spec: TrialSpec, outcome: _Outcome, timeout_s: float) -> dict[str, Any]:
@@ -867,9 +872,11 @@ def run_campaign(
 
 
 def run_plan(
-    plan: CampaignPlan, *, on_result: Callable[[dict[str, Any]], Any] | None = None, progress: bool = False
+    plan: CampaignPlan, *, on_result: Callable[[dict[str, Any]], Any] | None = None, progress: bool = False,
+    pool: TrialPool | None = None,
 ) -> dict[str, Any]:
-    """Run a campaign `plan_campaign` validated (`run_campaign`, from its first write on)."""
+    """Run a campaign `plan_campaign` validated (`run_campaign`, from its first write on), in its own worker
+    processes, or in `pool`'s (open, kept open: a protocol runs all its campaigns in one pool)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the workers
     plan.out.mkdir(parents=True, exist_ok=True)
     indices = [trial.object_index for trial in plan.planned]
@@ -881,7 +888,7 @@ def run_plan(
     tags = {asset.name: tuple(asset.tags) for asset in assets.values()}
     results = {run: dict(finished) for run, finished in plan.finished.items()}
     write_json_atomically(plan.summary_path, _summary(plan, results, tags))
-    return _execute(plan, assets, results, tags, on_result, progress)
+    return _execute(plan, assets, results, tags, on_result, progress, pool)
 
 
 def _wants_recording(plan: CampaignPlan, result: Mapping[str, Any]) -> bool:
@@ -893,6 +900,7 @@ def _wants_recording(plan: CampaignPlan, result: Mapping[str, Any]) -> bool:
 def _execute(
     plan: CampaignPlan, assets: dict[int, ObjectAsset], results: dict[_Run, dict[int, dict[str, Any]]],
     tags: dict[str, tuple[str, ...]], on_result: Callable[[dict[str, Any]], Any] | None, progress: bool,
+    given_pool: TrialPool | None,
 ) -> dict[str, Any]:
     from tqdm import tqdm
 
@@ -925,7 +933,7 @@ def _execute(
             tqdm(total=total, initial=finished, unit="trial", file=sys.stderr, disable=not progress, dynamic_ncols=True)
         )
         try:
-            pool = stack.enter_context(_TrialPool(max(1, min(plan.workers, len(jobs))), _run, plan.trial_timeout_s))
+            pool = given_pool or stack.enter_context(open_pool(max(1, min(plan.workers, len(jobs))), plan.trial_timeout_s))
             while jobs or pool.running:
                 while jobs and pool.has_room():
                     run, seed, records_only = jobs.popleft()

@@ -8,7 +8,7 @@ terminal, else one line per trial. At the end the campaign folder's report.html 
 command that resumes the campaign and exits 130.
 
 With ``--protocol paper`` the paper's evaluation runs (kpam_bt/eval/protocol.py): one campaign
-folder per task under --out (default runs/paper), the trials fixed by the protocol (so no TASK,
+folder per task under --out (default runs/PROTOCOL), the trials fixed by the protocol (so no TASK,
 --trials, --objects or --start-pose), one report for all of them. ``--dry-run`` prints its trial
 plan and runs nothing.
 """
@@ -33,7 +33,6 @@ from kpam_bt.eval.campaign import (
 
 DEFAULT_TRIALS = 20
 DEFAULT_OUT = "runs/eval"
-PROTOCOL_OUT = "runs/paper"
 
 
 def _progress(result: dict) -> None:
@@ -81,7 +80,7 @@ def _trials(args: argparse.Namespace) -> int:
 
 
 def _out_dir(args: argparse.Namespace) -> str:
-    return args.out_dir or (PROTOCOL_OUT if args.protocol else DEFAULT_OUT)
+    return args.out_dir or (f"runs/{args.protocol}" if args.protocol else DEFAULT_OUT)
 
 
 def check_arguments(args: argparse.Namespace) -> None:

@@ -51,6 +51,7 @@ from kpam_bt.eval.campaign import (
     CampaignInterrupted,
     CampaignPlan,
     PlannedTrial,
+    open_pool,
     plan_campaign,
     run_plan,
     write_json_atomically,
@@ -117,7 +118,19 @@ PAPER = Protocol(
         ProtocolPart("mug_on_rack", "mug", "upright", RACK_MUGS, tuple(range(5)), 5),
     ),
 )
-PROTOCOLS = {PAPER.name: PAPER}
+SOAK = Protocol(
+    name="soak",
+    description="500 trials over the three tasks in one pool of workers (kpam_bt/eval/soak.py checks them)",
+    parts=(
+        ProtocolPart("mug_on_shelf", "mug", "upright", tuple(range(100)), (0, 1), 2),
+        ProtocolPart("shoe_on_rack", "shoe", "upright", tuple(range(100)), (0, 1), 2),
+        ProtocolPart("mug_on_rack", "mug", "upright", tuple(range(50)), (0, 1), 2),
+    ),
+)
+"""Reliability, not the paper: 200 upright mugs on the shelf, 200 shoes and 100 mugs on the rack (test objects 0 .. 99,
+resp. 0 .. 49, 2 seeds each), one campaign after the other in the same worker processes, so a worker's memory can be
+followed over hundreds of trials."""
+PROTOCOLS = {PAPER.name: PAPER, SOAK.name: SOAK}
 
 
 # ---- the paper's numbers ------------------------------------------------------------------------------------------
@@ -264,19 +277,20 @@ def run_protocol(
     protocol: Protocol, plans: Sequence[CampaignPlan], out_dir: str | Path, *,
     on_result: Callable[[dict[str, Any]], Any] | None = None, progress: bool = False,
 ) -> list[dict[str, Any]]:
-    """Write protocol.json, then run each part's campaign in turn; returns their summaries. CampaignInterrupted
-    counts the trials of the whole protocol."""
+    """Write protocol.json, then run each part's campaign in turn, all in one pool of worker processes; returns their
+    summaries. CampaignInterrupted counts the trials of the whole protocol."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomically(out / PROTOCOL_FILE, plan_description(protocol, plans, out))
     size = [len(plan.runs) * len(plan.planned) for plan in plans]
     summaries = []
-    for number, plan in enumerate(plans):
-        try:
-            summaries.append(run_plan(plan, on_result=on_result, progress=progress))
-        except CampaignInterrupted as stop:
-            later = sum(len(done) for plan_after in plans[number + 1:] for done in plan_after.finished.values())
-            raise CampaignInterrupted(sum(size[:number]) + stop.finished + later, sum(size)) from None
+    with open_pool(max(1, plans[0].workers), plans[0].trial_timeout_s) as pool:
+        for number, plan in enumerate(plans):
+            try:
+                summaries.append(run_plan(plan, on_result=on_result, progress=progress, pool=pool))
+            except CampaignInterrupted as stop:
+                later = sum(len(done) for plan_after in plans[number + 1:] for done in plan_after.finished.values())
+                raise CampaignInterrupted(sum(size[:number]) + stop.finished + later, sum(size)) from None
     return summaries
 
 
