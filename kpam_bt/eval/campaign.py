@@ -44,6 +44,12 @@ replaced) is a result with ``success`` false, ``failure_reason`` ``{"code": "CRA
 the trial was stuck in), and the campaign goes on. Ctrl-C kills the workers and raises
 `CampaignInterrupted` once the files hold every finished trial.
 
+`backend` says where the workers are: ``local``, this machine's spawned processes (`TrialPool`),
+or ``ray``, Ray actors on a local Ray instance or on the cluster at `address`
+(kpam_bt/eval/ray_pool.py). Both keep the promises above, and the results stream back into the
+same files through the same code, so the same seeds give the same results under either and a
+campaign started under one is resumed under the other (the backend is not part of config.json).
+
 `record`: ``failures`` (the default) runs each failed trial again with a recording, right after
 it fails (the same seed gives the same run; a recording only observes); ``all`` records every
 trial as it runs; ``none``. A trial the runner stopped (CRASH, TRIAL_TIMEOUT) is not recorded.
@@ -80,6 +86,7 @@ if TYPE_CHECKING:
 
 RECORD_MODES = ("failures", "all", "none")
 DEFAULT_RECORD = "failures"
+BACKENDS = ("local", "ray")
 DEFAULT_TRIAL_TIMEOUT_S = 300.0
 CRASH, TRIAL_TIMEOUT = "CRASH", "TRIAL_TIMEOUT"
 RUNNER = "runner"
@@ -170,11 +177,14 @@ def _run(spec: TrialSpec) -> dict[str, Any]:
 # ---- inputs -------------------------------------------------------------------------------------------------------
 
 
-def check_workers(workers: int) -> str | None:
-    """A UserInputError for fewer than 1 or more than 4 x this machine's cores; a warning for more than its cores."""
+def check_workers(workers: int, on_this_machine: bool = True) -> str | None:
+    """A UserInputError for fewer than 1 or (workers `on_this_machine`, not a cluster's) more than 4 x this machine's
+    cores; a warning for more than its cores."""
     cores = os.cpu_count() or 1
     if workers < 1:
         raise UserInputError(f"--workers {workers}: must be at least 1")
+    if not on_this_machine:
+        return None
     if workers > WORKERS_PER_CORE_LIMIT * cores:
         raise UserInputError(
             f"--workers {workers}: more than {WORKERS_PER_CORE_LIMIT} x this machine's {cores} cores (use at most {cores})"
@@ -182,6 +192,29 @@ def check_workers(workers: int) -> str | None:
     if workers > cores:
         return f"--workers {workers}: more than this machine's {cores} cores; the trials share them and finish no sooner"
     return None
+
+
+@dataclass(frozen=True)
+class Backend:
+    """Where a campaign's workers run: ``local`` (this machine's spawned processes) or ``ray`` (Ray actors: on a local
+    Ray instance, or on the cluster whose head is at `address`, ``HOST:PORT``)."""
+
+    name: str = "local"
+    address: str | None = None
+
+
+def check_backend(name: str, address: str | None) -> Backend:
+    """The backend `name` (one of BACKENDS) at `address`; a UserInputError for an unknown one, an address without
+    ``ray``, and (kpam_bt/eval/ray_pool.py `check_ray`) Ray not installed or nothing answering at the address."""
+    if name not in BACKENDS:
+        raise UserInputError(f"--backend: '{name}' is not a backend {choices(BACKENDS)}")
+    if address is not None and name != "ray":
+        raise UserInputError(f"--address {address}: only with --backend ray (it is the address of a Ray cluster)")
+    if name == "ray":
+        from kpam_bt.eval.ray_pool import check_ray
+
+        check_ray(address)
+    return Backend(name, address)
 
 
 def given_objects(task: Any, indices: Sequence[int], objects_dir: str | Path) -> dict[int, ObjectAsset]:
@@ -249,6 +282,7 @@ class CampaignPlan:
     record: str
     trial_timeout_s: float
     workers: int
+    backend: Backend
 
     @property
     def seeds(self) -> tuple[int, ...]:
@@ -295,7 +329,7 @@ def plan_campaign(
     perception: Sequence[str] | None = None, workers: int = 1, objects_dir: str | Path | None = None,
     out_dir: str | Path = "runs/eval", object_pose: str | None = None, resume: bool = False,
     trial_timeout_s: float = DEFAULT_TRIAL_TIMEOUT_S, record: str = DEFAULT_RECORD,
-    tree_options: Mapping[str, Any] | None = None,
+    tree_options: Mapping[str, Any] | None = None, backend: str = "local", address: str | None = None,
 ) -> CampaignPlan:
     """Validate every input of `run_campaign` (every problem found, at once, as one UserInputError) and read what a
     resumed campaign finished; write nothing."""
@@ -306,7 +340,8 @@ def plan_campaign(
 
     problems: list[str] = []
     planned = _check_planned(trials, problems)
-    _collect(problems, lambda: check_workers(workers))
+    chosen = _collect(problems, lambda: check_backend(backend, address))
+    _collect(problems, lambda: check_workers(workers, on_this_machine=address is None))
     if not (math.isfinite(trial_timeout_s) and trial_timeout_s > 0):
         problems.append(f"--trial-timeout-s {trial_timeout_s}: must be a positive number of seconds")
     if record not in RECORD_MODES:
@@ -355,7 +390,7 @@ def plan_campaign(
     })
     plan = CampaignPlan(
         task_name, task, runs, stages, planned, out, suffix, config, given, {run: {} for run in runs}, {}, options,
-        record, float(trial_timeout_s), workers,
+        record, float(trial_timeout_s), workers, chosen,
     )
     _check_out_folder(plan, resume)
     return plan
@@ -543,34 +578,48 @@ def _serve(connection: Any, run: Callable[[TrialSpec], dict[str, Any]], timeout_
         dump.truncate()
         connection.send(("started", None))
         faulthandler.dump_traceback_later(timeout_s, file=dump)
-        try:
-            answer = ("result", run(spec))
-        except KeyboardInterrupt:
-            answer = ("interrupted", None)
-        except Exception:
-            answer = ("crash", traceback.format_exc())
+        answer = trial_answer(run, spec)
         faulthandler.cancel_dump_traceback_later()
         connection.send(answer)
         if answer[0] == "interrupted":
             return
 
 
-@dataclass
-class _Worker:
-    process: Any
-    connection: Any
-    dump: Path
-    job: Any = None
-    sent_s: float = 0.0
-    started_s: float | None = None
+def trial_answer(run: Callable[[TrialSpec], dict[str, Any]], spec: TrialSpec) -> tuple[str, Any]:
+    """What a worker answers for `spec` (any backend): ("result", run JSON), ("crash", traceback) or ("interrupted",
+    None)."""
+    try:
+        return "result", run(spec)
+    except KeyboardInterrupt:
+        return "interrupted", None
+    except Exception:
+        return "crash", traceback.format_exc()
+
+
+class WorkerClock:
+    """When a worker was sent its trial (`sent_s`) and began it (`started_s`, None until then), monotonic [s]."""
+
+    sent_s: float
+    started_s: float | None
 
     def deadline(self, timeout_s: float) -> float:
+        """When the worker is stopped: WORKER_START_LIMIT_S after sending, or KILL_GRACE_S past the trial's limit."""
         if self.started_s is None:
             return self.sent_s + WORKER_START_LIMIT_S
         return self.started_s + timeout_s + KILL_GRACE_S
 
     def elapsed_s(self) -> float:
         return time.monotonic() - (self.sent_s if self.started_s is None else self.started_s)
+
+
+@dataclass
+class _Worker(WorkerClock):
+    process: Any
+    connection: Any
+    dump: Path
+    job: Any = None
+    sent_s: float = 0.0
+    started_s: float | None = None
 
     def dumped(self) -> str:
         try:
@@ -586,10 +635,11 @@ class _Worker:
 
 
 @dataclass(frozen=True)
-class _Outcome:
+class TrialOutcome:
     """How a trial ended in its worker: ``result`` (`value` is the run JSON), ``crash`` (`value` is the traceback),
-    ``died`` (`value` is the worker's exit code; `traceback` what it dumped), ``timeout`` (`traceback` the stack it
-    was in) or ``unstarted`` (its worker had not begun it after WORKER_START_LIMIT_S)."""
+    ``died`` (`value` is the worker's exit code, or a Ray worker's account of its death; `traceback` what it dumped),
+    ``timeout`` (`traceback` the stack it was in) or ``unstarted`` (its worker had not begun it after
+    WORKER_START_LIMIT_S)."""
 
     kind: str
     value: Any
@@ -663,14 +713,14 @@ class TrialPool:
         self.workers.append(worker)
         return worker
 
-    def _end(self, worker: _Worker, outcome: _Outcome, kill: bool) -> tuple[Any, _Outcome]:
+    def _end(self, worker: _Worker, outcome: TrialOutcome, kill: bool) -> tuple[Any, TrialOutcome]:
         job, worker.job = worker.job, None
         if kill:
             worker.kill()
             self.workers.remove(worker)
         return job, outcome
 
-    def next_outcome(self) -> tuple[Any, _Outcome]:
+    def next_outcome(self) -> tuple[Any, TrialOutcome]:
         """Wait for a running trial to end: (its job, its outcome). KeyboardInterrupt when a worker was interrupted."""
         while True:
             running = [w for w in self.workers if w.job is not None]
@@ -691,25 +741,30 @@ class TrialPool:
                     if kind == "interrupted":
                         raise KeyboardInterrupt
                     if kind != "died":
-                        return self._end(worker, _Outcome(kind, value, worker.elapsed_s()), kill=False)
+                        return self._end(worker, TrialOutcome(kind, value, worker.elapsed_s()), kill=False)
                 elif worker.process.sentinel not in ready:
                     continue
                 worker.process.join(timeout=5.0)
-                outcome = _Outcome("died", worker.process.exitcode, worker.elapsed_s(), worker.dumped())
+                outcome = TrialOutcome("died", worker.process.exitcode, worker.elapsed_s(), worker.dumped())
                 return self._end(worker, outcome, kill=True)
             for worker in running:
                 if time.monotonic() >= worker.deadline(self.timeout_s):
-                    outcome = _Outcome("timeout" if worker.started_s is not None else "unstarted", None, worker.elapsed_s())
+                    outcome = TrialOutcome("timeout" if worker.started_s is not None else "unstarted", None, worker.elapsed_s())
                     worker.kill()
                     return self._end(worker, replace(outcome, traceback=worker.dumped()), kill=True)
 
 
-def open_pool(size: int, timeout_s: float) -> TrialPool:
-    """A pool of `size` worker processes running `_run`, each trial limited to `timeout_s` (a context manager)."""
+def open_pool(size: int, timeout_s: float, backend: Backend = Backend()) -> Any:
+    """A pool of `size` workers of `backend` running `_run`, each trial limited to `timeout_s` (a context manager):
+    `TrialPool`, or kpam_bt/eval/ray_pool.py's `RayTrialPool` with the same interface."""
+    if backend.name == "ray":
+        from kpam_bt.eval.ray_pool import RayTrialPool
+
+        return RayTrialPool(size, _run, timeout_s, backend.address)
     return TrialPool(size, _run, timeout_s)
 
 
-def runner_failure(task_name: str, spec: TrialSpec, outcome: _Outcome, timeout_s: float) -> dict[str, Any]:
+def runner_failure(task_name: str, spec: TrialSpec, outcome: TrialOutcome, timeout_s: float) -> dict[str, Any]:
     """The run JSON of a trial the runner stopped: CRASH (it raised, or its worker died) or TRIAL_TIMEOUT."""
     if outcome.kind == "timeout":
         code, message = TRIAL_TIMEOUT, f"the trial ran past its wall-clock limit of {timeout_s:g} s; its worker was killed"
@@ -722,8 +777,12 @@ def runner_failure(task_name: str, spec: TrialSpec, outcome: _Outcome, timeout_s
         stack = outcome.traceback
     else:
         exit_code = outcome.value
-        killed = isinstance(exit_code, int) and exit_code < 0
-        how = f"was killed by {signal.Signals(-exit_code).name}" if killed else f"ended with exit code {exit_code}"
+        if isinstance(exit_code, str):
+            how = f"died ({exit_code})"
+        elif isinstance(exit_code, int) and exit_code < 0:
+            how = f"was killed by {signal.Signals(-exit_code).name}"
+        else:
+            how = f"ended with exit code {exit_code}"
         code, message = CRASH, f"the worker process running the trial {how}"
         stack = outcome.traceback
     return {
@@ -855,9 +914,12 @@ def run_campaign(
     record: str = DEFAULT_RECORD,
     tree_options: Mapping[str, Any] | None = None,
     progress: bool = False,
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Run `trials` (a count, or `PlannedTrial` seeds and objects) per (tree, perception stage; default
-    ``learned``), from `object_pose` (default: the task's own), in `workers` processes; returns summary.json:
+    ``learned``), from `object_pose` (default: the task's own), in `workers` processes of `backend` (``local`` or
+    ``ray``, on the Ray cluster at `address` or a local Ray instance); returns summary.json:
     ``{"task", "start_pose", "trials", "complete", "perception": {stage: {"reads_ground_truth", "trees": {tree:
     summary}}}, "object_tags"}`` (files and rules: see the module).
 
@@ -866,7 +928,7 @@ def run_campaign(
     plan = plan_campaign(
         task_name, trials=trials, trees=trees, perception=perception, workers=workers, objects_dir=objects_dir,
         out_dir=out_dir, object_pose=object_pose, resume=resume, trial_timeout_s=trial_timeout_s, record=record,
-        tree_options=tree_options,
+        tree_options=tree_options, backend=backend, address=address,
     )
     return run_plan(plan, on_result=on_result, progress=progress)
 
@@ -933,7 +995,8 @@ def _execute(
             tqdm(total=total, initial=finished, unit="trial", file=sys.stderr, disable=not progress, dynamic_ncols=True)
         )
         try:
-            pool = given_pool or stack.enter_context(open_pool(max(1, min(plan.workers, len(jobs))), plan.trial_timeout_s))
+            size = max(1, min(plan.workers, len(jobs)))
+            pool = given_pool or stack.enter_context(open_pool(size, plan.trial_timeout_s, plan.backend))
             while jobs or pool.running:
                 while jobs and pool.has_room():
                     run, seed, records_only = jobs.popleft()

@@ -11,6 +11,10 @@ With ``--protocol paper`` the paper's evaluation runs (kpam_bt/eval/protocol.py)
 folder per task under --out (default runs/PROTOCOL), the trials fixed by the protocol (so no TASK,
 --trials, --objects or --start-pose), one report for all of them. ``--dry-run`` prints its trial
 plan and runs nothing.
+
+``--backend ray [--address HOST:PORT]`` runs the workers as Ray actors (kpam_bt/eval/ray_pool.py),
+on a local Ray instance or on the cluster at the address; the files, the report, the resume line
+and exit codes are the same as with the local pool (``--backend local``, the default).
 """
 
 from __future__ import annotations
@@ -72,6 +76,10 @@ def resume_command(args: argparse.Namespace) -> str:
         words += ["--trial-timeout-s", format(args.trial_timeout_s, "g")]
     if args.record != DEFAULT_RECORD:
         words += ["--record", args.record]
+    if args.backend != "local":
+        words += ["--backend", args.backend]
+    if args.address:
+        words += ["--address", args.address]
     return shlex.join([*words, "--resume"])
 
 
@@ -124,7 +132,7 @@ def _campaigns(args: argparse.Namespace, progress: bool) -> list[dict]:
     on_result = None if progress else _progress
     common = dict(
         trees=args.trees, perception=args.perception, workers=args.workers, resume=args.resume,
-        trial_timeout_s=args.trial_timeout_s, record=args.record,
+        trial_timeout_s=args.trial_timeout_s, record=args.record, backend=args.backend, address=args.address,
     )
     if not args.protocol:
         return [run_campaign(
@@ -172,7 +180,7 @@ def main(args: argparse.Namespace) -> int:
     check_arguments(args)
     if args.dry_run:
         return _dry_run(args)
-    warning = check_workers(args.workers)
+    warning = check_workers(args.workers, on_this_machine=args.address is None)
     if warning:
         print(f"kpam-bt eval: warning: {warning}", file=sys.stderr)
     out_dir = _out_dir(args)

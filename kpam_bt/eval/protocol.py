@@ -218,7 +218,7 @@ def trees_by_task(protocol: Protocol, trees: Sequence[str] | None) -> dict[str, 
 def plan_protocol(
     protocol: Protocol, *, trees: Sequence[str] | None, perception: Sequence[str] | None, out_dir: str | Path,
     workers: int = 1, resume: bool = False, trial_timeout_s: float = DEFAULT_TRIAL_TIMEOUT_S,
-    record: str = DEFAULT_RECORD,
+    record: str = DEFAULT_RECORD, backend: str = "local", address: str | None = None,
 ) -> list[CampaignPlan]:
     """Every part's campaign, validated (every problem of every part at once, one UserInputError); nothing written.
     The parts' folders are ``<out_dir>/<task>``; a folder that holds a protocol run is continued only with `resume`."""
@@ -234,7 +234,7 @@ def plan_protocol(
             plans.append(plan_campaign(
                 part.task, trials=part.planned(), trees=by_task[part.task], perception=perception, workers=workers,
                 out_dir=Path(out_dir) / part.task, object_pose=part.start_pose, resume=resume,
-                trial_timeout_s=trial_timeout_s, record=record,
+                trial_timeout_s=trial_timeout_s, record=record, backend=backend, address=address,
             ))
         except UserInputError as error:
             problems.extend(p for p in error.problems if p not in problems)
@@ -284,7 +284,7 @@ def run_protocol(
     write_json_atomically(out / PROTOCOL_FILE, plan_description(protocol, plans, out))
     size = [len(plan.runs) * len(plan.planned) for plan in plans]
     summaries = []
-    with open_pool(max(1, plans[0].workers), plans[0].trial_timeout_s) as pool:
+    with open_pool(max(1, plans[0].workers), plans[0].trial_timeout_s, plans[0].backend) as pool:
         for number, plan in enumerate(plans):
             try:
                 summaries.append(run_plan(plan, on_result=on_result, progress=progress, pool=pool))
