@@ -20,6 +20,10 @@ TASKS_HELP = "a shipped task name (mug_on_shelf, mug_on_rack, shoe_on_rack) or a
 PERCEPTION_STAGES = ("learned", "oracle")
 START_POSES = ("upright", "lying", "any")  # kpam_bt.world.cell.OBJECT_POSES, not imported here (pybullet)
 PROTOCOLS = ("paper", "soak")  # kpam_bt.eval.protocol.PROTOCOLS, not imported here
+FAULT_HELP = (
+    "inject a fault, NAME[:PARAM] (kpam_bt/eval/faults.py): nudge, slip, gripper_no_close, depth_dropout, occlusion, "
+    "keypoint_swap, planner_fail, knock_off"
+)
 START_POSE_HELP = "how the object starts on the table (default: the task's own scene.object_pose)"
 PERCEPTION_HELP = (
     "learned: the shipped segmentation and keypoint networks (default); oracle: an ablation that READS GROUND-TRUTH "
@@ -60,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--object", dest="object_dir", help="an object asset directory (object.yaml)")
     run.add_argument("--rerun", dest="rerun_path", help="write a recording of the trial to this .rrd file")
     run.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
+    run.add_argument("--fault", help=FAULT_HELP)
     run.add_argument("--perception", choices=PERCEPTION_STAGES, default="learned", help=PERCEPTION_HELP)
     run.add_argument("--start-pose", choices=START_POSES, help=START_POSE_HELP)
     run.set_defaults(run=_handler("kpam_bt.eval.trial_cmd:main"))
@@ -78,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--start-pose", choices=START_POSES, help=START_POSE_HELP)
     evaluate.add_argument("--resume", action="store_true", help="continue the campaign in --out, skipping its finished trials (the options must match its config.json)")
     evaluate.add_argument("--trial-timeout-s", type=float, default=300.0, help="wall-clock limit of one trial: past it, its worker is killed and the trial recorded as TRIAL_TIMEOUT (default 300)")
+    evaluate.add_argument("--fault", help=FAULT_HELP + " in every trial (recorded in config.json; not with --protocol)")
     evaluate.add_argument("--record", choices=("failures", "all", "none"), default="failures", help="rerun recordings (.rrd) in the run's recordings/: of failed trials (run again with a recording; the default), of all, or none")
     evaluate.add_argument("--backend", choices=("local", "ray"), default="local", help="where the workers run: local, this machine's processes (the default); ray, Ray actors on a local Ray instance or, with --address, a Ray cluster (pip install -e '.[ray]')")
     evaluate.add_argument("--address", help="with --backend ray: the Ray cluster's head, HOST:PORT (`ray start --head` prints it) or ray://HOST:PORT; --out must be a folder every node sees")

@@ -1,4 +1,4 @@
-"""`kpam-bt eval TASK [--trials N] [--workers K] [--tree NAME ...] [--perception STAGE ...] [--start-pose POSE] [--objects DIR] [--out DIR] [--resume] [--trial-timeout-s S] [--record MODE] [--json]`,
+"""`kpam-bt eval TASK [--trials N] [--workers K] [--tree NAME ...] [--perception STAGE ...] [--start-pose POSE] [--objects DIR] [--out DIR] [--resume] [--trial-timeout-s S] [--record MODE] [--fault NAME[:PARAM]] [--json]`,
 and `kpam-bt eval --protocol paper [--dry-run] [--tree NAME ...] [--perception STAGE ...] [--out DIR] ...`.
 
 Every (tree, perception stage) runs on the same seeds and objects, from the same kind of start pose
@@ -69,6 +69,8 @@ def resume_command(args: argparse.Namespace) -> str:
         words += ["--start-pose", args.start_pose]
     if args.objects_dir:
         words += ["--objects", args.objects_dir]
+    if args.fault:
+        words += ["--fault", args.fault]
     words += ["--out", _out_dir(args)]
     if args.workers != 1:
         words += ["--workers", str(args.workers)]
@@ -98,7 +100,9 @@ def check_arguments(args: argparse.Namespace) -> None:
         fixed = f"--protocol {args.protocol} fixes the tasks, objects, starts and trials (see --dry-run)"
         if args.task:
             problems.append(f"TASK {args.task}: {fixed}; give no TASK")
-        for option, given in (("--trials", args.trials), ("--objects", args.objects_dir), ("--start-pose", args.start_pose)):
+        fixed_options = (("--trials", args.trials), ("--objects", args.objects_dir), ("--start-pose", args.start_pose),
+                         ("--fault", args.fault))
+        for option, given in fixed_options:
             if given is not None:
                 problems.append(f"{option}: {fixed}; leave {option} out")
     else:
@@ -137,7 +141,7 @@ def _campaigns(args: argparse.Namespace, progress: bool) -> list[dict]:
     if not args.protocol:
         return [run_campaign(
             args.task, trials=_trials(args), objects_dir=args.objects_dir, out_dir=_out_dir(args),
-            object_pose=args.start_pose, on_result=on_result, progress=progress, **common,
+            object_pose=args.start_pose, on_result=on_result, progress=progress, fault=args.fault, **common,
         )]
     from kpam_bt.eval.protocol import PROTOCOLS, plan_protocol, run_protocol
 

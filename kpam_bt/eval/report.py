@@ -21,6 +21,9 @@ seed order. The page holds, per run:
   tree), paired by seed: both succeeded, only A, only B, neither;
 - the failed trials, with links to their recordings (.rrd) where the summary lists one, and the
   tracebacks of trials the runner stopped (CRASH, TRIAL_TIMEOUT).
+- with campaigns of injected faults (``config.json``'s ``fault``, kpam_bt/eval/faults.py): per fault, the trees
+  side by side with the fault-free campaign of the same task, start and stage, the share of its success rate,
+  the recoveries fired and the trials that let the object go from height (``safety``).
 
 A log line that cannot be read is left out and named in the page's warnings. A folder holding no
 campaign, or a summary that is not one, is a UserInputError.
@@ -91,10 +94,11 @@ class Run:
     recordings: Mapping[int, Path]  # seed -> recording
     object_tags: Mapping[str, tuple[str, ...]]
     where: str = ""  # the campaign folder, named where another folder holds the same run
+    fault: str | None = None  # the campaign's injected fault (config.json), NAME:PARAM
 
     @property
-    def key(self) -> tuple[str, str, str, str]:
-        return self.task, self.start_pose, self.stage, self.tree
+    def key(self) -> tuple[str, str, str, str, str | None]:
+        return self.task, self.start_pose, self.stage, self.tree, self.fault
 
     @property
     def shown_tree(self) -> str:
@@ -102,7 +106,8 @@ class Run:
 
     @property
     def label(self) -> str:
-        return f"{self.shown_tree} ({self.stage}, {self.start_pose})"
+        fault = f", fault {self.fault}" if self.fault else ""
+        return f"{self.shown_tree} ({self.stage}, {self.start_pose}{fault})"
 
     def tagged(self, tag: str) -> list[dict[str, Any]]:
         return [r for r in self.results if tag in self.object_tags.get(r["object"], ())]
@@ -196,6 +201,7 @@ def _campaign_runs(summary_path: Path, warnings: list[str]) -> tuple[Campaign, l
         ) from None
     config_path = folder / f"config{suffix}.json"
     config = _read_json(config_path) if config_path.is_file() else {}
+    fault = config.get("fault") if isinstance(config, dict) else None
     tags = _object_tags(summary, folder)
     runs = []
     for stage, (reads_ground_truth, trees) in stages.items():
@@ -206,7 +212,10 @@ def _campaign_runs(summary_path: Path, warnings: list[str]) -> tuple[Campaign, l
                 if found:
                     recordings[int(found.group(1))] = folder / listed
             results = _read_log(folder / stage / f"{tree}{suffix}" / "trials.jsonl", warnings)
-            runs.append(Run(task, start_pose, stage, tree, reads_ground_truth, folder, tuple(results), recordings, tags))
+            runs.append(Run(
+                task, start_pose, stage, tree, reads_ground_truth, folder, tuple(results), recordings, tags,
+                fault=str(fault) if fault else None,
+            ))
     planned = int(summary.get("trials", 0) or 0)
     campaign = Campaign(
         folder, summary_path, task, start_pose, planned, all(len(run.results) >= planned for run in runs),
@@ -422,6 +431,46 @@ def _paper_section(runs: Sequence[Run]) -> str:
     return _section("The paper beside ours", note, _table(header, rows))
 
 
+def _fault_section(runs: Sequence[Run]) -> str:
+    """Per (task, start, stage): each fault's trees side by side with the fault-free campaign of the same seeds, the
+    recoveries that fired and the releases from height; empty when no campaign had a fault."""
+    if not any(run.fault for run in runs):
+        return ""
+    groups: dict[tuple[str, str, str], list[Run]] = defaultdict(list)
+    for run in runs:
+        groups[(run.task, run.start_pose, run.stage)].append(run)
+    rows = []
+    for (task, start_pose, stage), group in groups.items():
+        if not any(run.fault for run in group):
+            continue
+        fault_free = {run.shown_tree: run for run in group if not run.fault}
+        for run in sorted(group, key=lambda r: (r.fault is not None, r.fault or "", r.shown_tree)):
+            s, n, _ = _success(run.results)
+            baseline = fault_free.get(run.shown_tree)
+            share = "-"
+            if run.fault and baseline is not None:
+                seeds = {r["seed"] for r in run.results}
+                base_s, base_n, _ = _success([r for r in baseline.results if r["seed"] in seeds])
+                share = "-" if not base_s or not n else _percent((s / n) / (base_s / base_n))
+            injected = sum(bool((r.get("fault") or {}).get("injected")) for r in run.results)
+            fired = Counter(record["name"] for r in run.results for record in r["recoveries"])
+            unsafe = sum(not (r.get("safety") or {}).get("safe", True) for r in run.results)
+            rows.append([
+                task, start_pose, stage, run.fault or "none (fault-free)", run.shown_tree, f"{s}/{n}", share,
+                f"{injected}/{n}" if run.fault else "-",
+                ", ".join(f"{name} x{count}" for name, count in sorted(fired.items())) or "none", unsafe,
+            ])
+    note = (
+        "<p>Each fault's campaign on the same seeds as the fault-free one; <i>of fault-free</i> is the success rate as a "
+        "share of the same tree's fault-free rate on those seeds (the goal for the full tree: at least 90 %). "
+        "<i>Injected</i>: trials in which the fault's trigger came (a trial can end before it). <i>Unsafe</i>: trials "
+        "whose object was let go from higher than 3 cm or ended off the table (kpam_bt/eval/safety.py).</p>"
+    )
+    header = ["task", "start", "perception", "fault", "tree", "success", "of fault-free", "injected", "recoveries fired",
+              "unsafe"]
+    return _section("Injected faults: trees side by side", note, _table(header, rows))
+
+
 def _errors_section(runs: Sequence[Run]) -> str:
     parts = []
     for metric, title, lines in HISTOGRAMS:
@@ -623,9 +672,9 @@ pre { font-size: 0.8em; background: #f7f7f7; padding: 0.5em; overflow-x: auto; }
 def render_report(folder: CampaignFolder, page_folder: Path) -> str:
     """The page as HTML text; links to recordings are relative to `page_folder`, where the page will be. The same
     campaigns give the same bytes."""
-    runs = sorted(folder.runs, key=lambda r: (r.task, r.start_pose, r.stage, r.tree))
+    runs = sorted(folder.runs, key=lambda r: (r.task, r.start_pose, r.stage, r.tree, r.fault or ""))
     sections = [
-        _overview(folder), _paper_section(runs), _success_section(runs), _errors_section(runs),
+        _overview(folder), _paper_section(runs), _fault_section(runs), _success_section(runs), _errors_section(runs),
         _recoveries_section(runs), _failures_section(runs), _timing_section(runs), _comparison_section(runs),
         _failed_section(runs, page_folder),
     ]

@@ -3,6 +3,7 @@
     result = run_trial("mug_on_rack", seed=3)             # the task's own tree, test instance 3, learned perception
     result = run_trial("mug_on_rack", 3, perception="oracle")   # the ablation that reads ground truth
     result = run_trial("mug_on_shelf", 3, object_pose="lying")  # the task's mug, started on its side
+    result = run_trial("mug_on_shelf", 3, fault="nudge:0.03")   # an injected fault (kpam_bt/eval/faults.py)
     result.as_dict()                                      # the run JSON of docs/architecture.md
 
 The seed fixes everything: the object (the category's test-split instance with index = seed,
@@ -19,7 +20,10 @@ keypoints the skills acted on (their ``perception_log``) are compared with the t
 the capture they came from (SimRobot tells the runner of every capture, and the runner notes the
 object's true pose then; the object does not move between a perception round and SolveKpam), and
 the execution error compares where the final action was to put the true keypoints with where
-they ended (`kpam_bt.eval.judges.execution_error`).
+they ended (`kpam_bt.eval.judges.execution_error`). Every step is watched for falls of the object
+(`kpam_bt.eval.safety.FallWatch`: a release from height, an object off the table), whatever the
+tree's outcome. An injected fault (`kpam_bt.eval.faults`) is installed here, in the simulator and
+around the robot's components (SimRobot's hooks, the detector, the planner); the result records it.
 
 A task failure is a result (``success`` false, ``failure_reason`` from the failing skill's error
 report, or from the judge when the tree finished but the physics check fails; an object that
@@ -80,6 +84,8 @@ class TrialResult:
     recoveries: list[dict[str, str]]
     ticks: int
     perception: dict[str, Any]
+    fault: dict[str, Any] | None = None
+    safety: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -287,6 +293,7 @@ def run_trial(
     tree_options: Mapping[str, Any] | None = None,
     perception: str = "learned",
     object_pose: str | None = None,
+    fault: str | None = None,
 ) -> TrialResult:
     """Run one trial of a task (a shipped name or a task file) with `tree` (default: the task's own).
 
@@ -294,20 +301,26 @@ def run_trial(
 
     `tree_options` are passed to the tree builder (TreeOptions fields, e.g. ``max_new_views``).
     `perception` names the perception stage (kpam_bt.skills.perception_stage.STAGES); with
-    networks, torch runs on one thread (trials run side by side, one per core).
+    networks, torch runs on one thread (trials run side by side, one per core). `fault` is a fault to
+    inject, ``NAME[:PARAM]`` (kpam_bt.eval.faults.parse_fault; a bad one is a UserInputError).
     """
     from py_trees.blackboard import Blackboard
 
     from kpam_bt.executive import run_tree
     from kpam_bt.manipulation.toolbox import Toolbox, ToolboxConfig
     from kpam_bt.skills.base import Resources
-    from kpam_bt.skills.perception_stage import ORACLE_GROUND_TRUTH, PERCEPTION_STAGE, load_networks, perception_stage
+    from kpam_bt.skills.perception_stage import (
+        DETECTOR_WRAPPER, ORACLE_GROUND_TRUTH, PERCEPTION_STAGE, load_networks, perception_stage,
+    )
     from kpam_bt.skills import dataflow as keys
     from kpam_bt.world.cell import ObjectNotSettled
     from kpam_bt.registry import category_keypoints
     from kpam_bt.world.sim_robot import SimRobot
+    from kpam_bt.eval.faults import injection, parse_fault
+    from kpam_bt.eval.safety import FallWatch
 
     start_s = time.perf_counter()
+    fault_spec = None if fault is None else parse_fault(fault)
     stage = perception_stage(perception)
     if stage.uses_networks:
         import torch
@@ -330,7 +343,15 @@ def run_trial(
                 {"total_s": time.perf_counter() - start_s}, [], 0, {"stage": stage.name, "first": None, "reperceived": None},
             )
         captures = CaptureLog(cell)
-        robot = SimRobot(cell, on_capture=captures)
+        falls = FallWatch(cell)
+        injected = None if fault_spec is None else injection(fault_spec, cell, seed)
+
+        def after_step() -> None:
+            if injected is not None:
+                injected.after_step()
+            falls()
+
+        robot = SimRobot(cell, on_capture=captures, on_step=after_step, fault=injected)
         toolbox = stack.enter_context(Toolbox(robot, ToolboxConfig(seed=seed)))
         recorder = None
         on_tick = None
@@ -343,6 +364,9 @@ def run_trial(
         extras = {PERCEPTION_STAGE: stage.name, "toolbox": toolbox, "seed": seed}
         if stage.reads_ground_truth:  # the named ablation, and only it, is handed ground truth
             extras[ORACLE_GROUND_TRUTH] = ground_truth_keypoints(cell)
+        if injected is not None:  # the robot's components with the fault in them; the tree cannot tell
+            extras[DETECTOR_WRAPPER] = injected.detector
+            toolbox.plan_motion = injected.planner(toolbox.plan_motion)
         resources = Resources(task=task, robot=robot, recorder=recorder, extras=extras)
         log_key, action_key = (Blackboard.absolute_name("/", key) for key in (keys.PERCEPTION_LOG, keys.ACTION))
         for key in (log_key, action_key):
@@ -364,6 +388,7 @@ def run_trial(
         if on_tick is not None:
             on_tick.finish(execution.ticks + 1, metrics, failure)
         sim_time_s = cell.sim_time_s
+        safety = falls.as_dict()
     run = execution.as_dict()
     timings = {
         "total_s": time.perf_counter() - start_s,
@@ -386,4 +411,6 @@ def run_trial(
         recoveries=run["recoveries"],
         ticks=execution.ticks,
         perception=scored,
+        fault=None if injected is None else injected.as_dict(),
+        safety=safety,
     )

@@ -1,4 +1,4 @@
-"""`kpam-bt run TASK [--seed N] [--tree NAME] [--object DIR] [--perception {learned,oracle}] [--start-pose {upright,lying,any}] [--rerun FILE.rrd] [--json]`.
+"""`kpam-bt run TASK [--seed N] [--tree NAME] [--object DIR] [--perception {learned,oracle}] [--start-pose {upright,lying,any}] [--rerun FILE.rrd] [--fault NAME[:PARAM]] [--json]`.
 
 One trial end to end, with the perception stage named (default learned; oracle reads ground truth)
 and the object's start pose (default: the task's own ``scene.object_pose``).
@@ -32,11 +32,14 @@ def main(args: argparse.Namespace) -> int:
     check_flags(args)
     result = run_trial(
         args.task, args.seed, tree=args.tree, object_dir=args.object_dir, rerun_path=args.rerun_path,
-        perception=args.perception, object_pose=args.start_pose,
+        perception=args.perception, object_pose=args.start_pose, fault=args.fault,
     )
     reason = result.failure_reason
     outcome = "success" if reason is None else f"FAILED: {reason['code']} from {reason['skill']}: {reason['message']}"
     print(f"kpam-bt run: {result.task} seed {result.seed}, tree {result.tree}, object {result.object}, {result.start_pose} start: {outcome}")
+    if result.fault is not None:
+        events = "; ".join(f"{e['what']} at {e['sim_time_s']:.2f} s" for e in result.fault["events"]) or "never triggered"
+        print(f"  fault {result.fault['spec']}: {events}")
     for record in result.recoveries:
         print(f"  recovery '{record['name']}' on {record['code']} from {record['skill']}: {record['message']}")
     print(

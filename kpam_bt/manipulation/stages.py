@@ -19,7 +19,7 @@ from kpam_bt.motion.execution import TrajectoryExecution
 from kpam_bt.motion.ik import solve_ik
 from kpam_bt.motion.kinematics import TOOL_FRAME
 from kpam_bt.motion.path_check import Allowance, AttachedBody
-from kpam_bt.motion.planner import NoPathFound, plan_motion
+from kpam_bt.motion.planner import NoPathFound
 from kpam_bt.motion.trajectory import trajectory_along_path
 from kpam_bt.skills.codes import ErrorCode
 
@@ -71,7 +71,7 @@ def free_motion(
     """A checked collision-free joint motion to q_goal (direct, lift-move-descend or RRT-Connect);
     with `attached`, the hand holds that object and the motion watches the grasp."""
     try:
-        plan = plan_motion(
+        plan = toolbox.plan_motion(
             toolbox.robot.joint_positions(),
             q_goal,
             toolbox.checker,

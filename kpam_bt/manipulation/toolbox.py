@@ -18,7 +18,7 @@ from kpam_bt.motion.gripper import Gripper, GripperConfig
 from kpam_bt.motion.ik import IkConfig
 from kpam_bt.motion.kinematics import PandaModel, panda_model
 from kpam_bt.motion.path_check import PathCheckConfig, PathChecker
-from kpam_bt.motion.planner import PlannerConfig
+from kpam_bt.motion.planner import PlannerConfig, plan_motion
 from kpam_bt.motion.trajectory import JointSpeedLimits, panda_speed_limits
 from kpam_bt.robot_interface import RobotInterface
 
@@ -53,6 +53,7 @@ class Toolbox:
         self.limits: JointSpeedLimits = panda_speed_limits()
         self.gripper = Gripper(robot, config.gripper)
         self.rng = np.random.default_rng(config.seed)
+        self.plan_motion = plan_motion  # the free-space planner the primitives call (a runner's injected fault wraps it)
 
     def close(self) -> None:
         self.checker.close()

@@ -46,6 +46,10 @@ ORACLE_GROUND_TRUTH = "oracle_ground_truth_keypoints_W"
 PERCEPTION_STAGE = "perception"
 """``Resources.extras`` key of the run's perception stage name (absent: DEFAULT_STAGE)."""
 
+DETECTOR_WRAPPER = "detector_wrapper"
+"""``Resources.extras`` key of a callable the runner may give: detector -> the detector as the skills get it (an
+injected fault of the perception system, kpam_bt/eval/faults.py; absent: the detector itself)."""
+
 STAGE_CONFIG = "stage"
 """The value of a skill's ``segmenter`` / ``detector`` config field that means: the run's stage's own."""
 
@@ -173,8 +177,9 @@ def make_detector(name: str, resources: Resources, skill: str, seed: int = 0) ->
     """The detector `name` (``stage`` = the run's stage's) for the run's task category; `skill` names the asker."""
     stage = perception_stage(resources.extras.get(PERCEPTION_STAGE, DEFAULT_STAGE), "resources.extras['perception']")
     category = resources.require("task", skill).category
+    wrapped: Callable[[KeypointDetector], KeypointDetector] = resources.extras.get(DETECTOR_WRAPPER, lambda detector: detector)
     if _chosen("detector", name, DETECTORS, stage.detector, skill) == "network":
-        return _network_detector(category)
+        return wrapped(_network_detector(category))
     from kpam_bt.perception.oracle import OracleDetectorConfig, OracleKeypointDetector
 
     ground_truth: Callable[[], Mapping[str, np.ndarray]] | None = resources.extras.get(ORACLE_GROUND_TRUTH)
@@ -182,7 +187,7 @@ def make_detector(name: str, resources: Resources, skill: str, seed: int = 0) ->
         raise MissingResourceError(
             f"skill '{skill}' uses the oracle detector, which needs resources.extras['{ORACLE_GROUND_TRUTH}']"
         )
-    return OracleKeypointDetector(ground_truth, OracleDetectorConfig.for_category(category, seed=seed))
+    return wrapped(OracleKeypointDetector(ground_truth, OracleDetectorConfig.for_category(category, seed=seed)))
 
 
 @dataclass(frozen=True, eq=False)

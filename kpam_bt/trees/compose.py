@@ -4,8 +4,14 @@ Data flow (docs/architecture.md, One trial; keys in `kpam_bt.skills.dataflow`), 
 
     mug_on_rack {-}
         Pick and place (recoveries <= R)      regrasp on GRASP_FAILED | GRASP_LOST | UNREACHABLE:
-            Pick and place attempt {-}          open (puts down what the hand holds), back off,
-                Forget earlier views and clouds,  next grasp candidate, then all again
+            Pick and place attempt {-}          set down what the hand still holds where it was
+                                                picked (SetDown), open, back off,
+                                                next grasp candidate, then all again;
+                                              look again on COLLISION | NO_GRASP (the object is not
+                                                where, or not how, it was seen: touched before it was
+                                                reached, no grasp leads to a place): set down, open,
+                                                back off, then all again
+                Forget earlier views and clouds,
                 Start from the best kPAM solution
                 Perception (recoveries <= V)  next viewpoint on LOW_CONFIDENCE | NO_OBJECT;
                     Perceive, FuseKeypoints,    none left (EXHAUSTED): the LOW_CONFIDENCE stands
@@ -102,16 +108,26 @@ def pick_and_place(name: str, options: TreeOptions, skills: SkillSource) -> Beha
         "regrasp",
         {ErrorCode.GRASP_FAILED, ErrorCode.GRASP_LOST, ErrorCode.UNREACHABLE},
         [
+            skills.make("SetDown", "Set down what the hand holds"),
             skills.make("Release", "Open gripper"),
             skills.make("Retreat", "Back off"),
             next_alternative("Next grasp candidate", keys.GRASP_INDEX),
+        ],
+    )
+    look_again = recovery(
+        "look again",
+        {ErrorCode.COLLISION, ErrorCode.NO_GRASP},
+        [
+            skills.make("SetDown", "Set down what the hand holds (look again)"),
+            skills.make("Release", "Open gripper (look again)"),
+            skills.make("Retreat", "Back off (look again)"),
         ],
     )
     return py_trees.composites.Sequence(
         name,
         memory=True,
         children=[
-            with_recoveries("Pick and place", attempt, [regrasp], options.max_regrasps),
+            with_recoveries("Pick and place", attempt, [regrasp, look_again], options.max_regrasps),
             skills.make("Release"),
             skills.make("Retreat"),
         ],

@@ -5,7 +5,12 @@ senses (joint states, gripper width and force, the external-torque estimate, cam
 takes its commands (joint targets, gripper targets); the object's body, pose and asset stay in the
 cell, which the trial runner keeps. Captures carry no segmentation image; each capture is also
 handed to `on_capture` (the runner notes the object's true pose then, to score perception after
-the run: nothing flows back).
+the run: nothing flows back), and the runner may watch every step (`on_step`: its safety monitor and the
+faults of the world, kpam_bt/eval/faults.py).
+
+An injected fault of the robot's own hardware (`RobotFault`: a hand that ignores a command, a damaged
+image) sits between the commands and the cell, or between the cell and a capture; skills cannot tell it
+is there, only what it does.
 
 Simulator artefacts worked around here, named as such:
 
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 import numpy as np
 import pybullet as p
@@ -44,6 +50,18 @@ class JointControlGains:
     velocity_gain: float = 1.0  # normalised Kd
 
 
+class RobotFault(Protocol):
+    """An injected fault of the robot's hardware (kpam_bt.eval.faults.Injection implements it)."""
+
+    def gripper_command(self, width_m: float, force_N: float) -> tuple[float, float] | None:
+        """The hand's command as the hand carries it out (None: ignored)."""
+        ...
+
+    def observation(self, observation: Observation) -> Observation:
+        """A capture as the camera delivers it."""
+        ...
+
+
 class SimRobot:
     """The Panda of a `Cell` behind the robot interface; the cell must hold its object already."""
 
@@ -53,11 +71,15 @@ class SimRobot:
         gains: JointControlGains = JointControlGains(),
         torque_config: ExternalTorqueConfig = ExternalTorqueConfig(),
         on_capture: Callable[[Observation], None] | None = None,
+        on_step: Callable[[], None] | None = None,
+        fault: RobotFault | None = None,
     ):
         self._cell = cell
         self._robot = cell.robot
         self._gains = gains
         self._on_capture = on_capture
+        self._on_step = on_step
+        self._fault = fault
         self._scene = KnownScene(cell.layout, tuple(name for name in cell.bodies if name in FIXTURE_NAMES))
         self._torques = ExternalTorqueEstimator(cell.client, cell.robot.body, cell.time_step_s, torque_config)
         self._opened_to_m = self._robot.gripper_width()
@@ -77,6 +99,8 @@ class SimRobot:
         self._torques.before_step()
         self._cell.step()
         self._torques.after_step()
+        if self._on_step is not None:
+            self._on_step()
 
     def joint_positions(self) -> np.ndarray:
         return self._robot.q()
@@ -118,6 +142,11 @@ class SimRobot:
         return float(np.mean([abs(s[3]) for s in states]))
 
     def command_gripper(self, width_m: float, force_N: float) -> None:
+        if self._fault is not None:
+            carried_out = self._fault.gripper_command(width_m, force_N)
+            if carried_out is None:
+                return
+            width_m, force_N = carried_out
         if width_m > self._robot.gripper_width():
             self.release_finger_anchors()
         self._robot.command_gripper(width_m, force_N)
@@ -136,4 +165,6 @@ class SimRobot:
         observation = self._cell.capture(camera)
         if self._on_capture is not None:
             self._on_capture(observation)
+        if self._fault is not None:
+            observation = self._fault.observation(observation)
         return replace(observation, segmentation=None)
