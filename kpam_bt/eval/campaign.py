@@ -94,7 +94,7 @@ RUNNER = "runner"
 CONFIG_FORMAT_VERSION = 1
 CONFIG_FIELDS = (
     "format_version", "kpam_bt_version", "task", "start_pose", "trees", "perception", "seeds", "objects",
-    "objects_dir", "tree_options", "trial_timeout_s",
+    "objects_dir", "tree_options", "trial_timeout_s", "fault",
 )
 """config.json: every field must match for a campaign to be resumed."""
 WORKERS_PER_CORE_LIMIT = 4
@@ -135,6 +135,7 @@ class TrialSpec:
     object_pose: str
     tree_options: Mapping[str, Any] = field(default_factory=dict)
     rerun_path: str | None = None
+    fault: str | None = None  # an injected fault, NAME:PARAM (kpam_bt/eval/faults.py)
 
 
 class CampaignInterrupted(KeyboardInterrupt):
@@ -167,7 +168,7 @@ def _run(spec: TrialSpec) -> dict[str, Any]:
     global _TRIALS_IN_THIS_PROCESS
     result = run_trial(
         spec.task, spec.seed, tree=spec.tree, object_dir=spec.object_dir, perception=spec.perception,
-        object_pose=spec.object_pose, tree_options=spec.tree_options, rerun_path=spec.rerun_path,
+        object_pose=spec.object_pose, tree_options=spec.tree_options, rerun_path=spec.rerun_path, fault=spec.fault,
     ).as_dict()
     _TRIALS_IN_THIS_PROCESS += 1
     result["worker"] = {"pid": os.getpid(), "trial": _TRIALS_IN_THIS_PROCESS, "rss_mb": round(resident_memory_mb(), 1)}
@@ -330,15 +331,18 @@ def plan_campaign(
     out_dir: str | Path = "runs/eval", object_pose: str | None = None, resume: bool = False,
     trial_timeout_s: float = DEFAULT_TRIAL_TIMEOUT_S, record: str = DEFAULT_RECORD,
     tree_options: Mapping[str, Any] | None = None, backend: str = "local", address: str | None = None,
+    fault: str | None = None,
 ) -> CampaignPlan:
     """Validate every input of `run_campaign` (every problem found, at once, as one UserInputError) and read what a
     resumed campaign finished; write nothing."""
     from kpam_bt import __version__, registry
+    from kpam_bt.eval.faults import parse_fault
     from kpam_bt.eval.trial import with_start_pose
     from kpam_bt.skills.perception_stage import DEFAULT_STAGE, load_networks, perception_stage
     from kpam_bt.task import load_task
 
     problems: list[str] = []
+    fault_spec = None if fault is None else _collect(problems, lambda: parse_fault(fault))
     planned = _check_planned(trials, problems)
     chosen = _collect(problems, lambda: check_backend(backend, address))
     _collect(problems, lambda: check_workers(workers, on_this_machine=address is None))
@@ -387,6 +391,7 @@ def plan_campaign(
         "objects_dir": None if objects_dir is None else str(Path(objects_dir).resolve()),
         "tree_options": options,
         "trial_timeout_s": float(trial_timeout_s),
+        "fault": None if fault_spec is None else str(fault_spec),
     })
     plan = CampaignPlan(
         task_name, task, runs, stages, planned, out, suffix, config, given, {run: {} for run in runs}, {}, options,
@@ -916,19 +921,21 @@ def run_campaign(
     progress: bool = False,
     backend: str = "local",
     address: str | None = None,
+    fault: str | None = None,
 ) -> dict[str, Any]:
     """Run `trials` (a count, or `PlannedTrial` seeds and objects) per (tree, perception stage; default
     ``learned``), from `object_pose` (default: the task's own), in `workers` processes of `backend` (``local`` or
     ``ray``, on the Ray cluster at `address` or a local Ray instance); returns summary.json:
     ``{"task", "start_pose", "trials", "complete", "perception": {stage: {"reads_ground_truth", "trees": {tree:
-    summary}}}, "object_tags"}`` (files and rules: see the module).
+    summary}}}, "object_tags"}`` (files and rules: see the module). `fault` is injected in every trial
+    (``NAME[:PARAM]``, kpam_bt/eval/faults.py; config.json records it).
 
     `on_result` gets each new trial's run JSON; `progress` shows a progress bar on stderr. Raises UserInputError
     before writing anything, and CampaignInterrupted on Ctrl-C (the finished trials kept)."""
     plan = plan_campaign(
         task_name, trials=trials, trees=trees, perception=perception, workers=workers, objects_dir=objects_dir,
         out_dir=out_dir, object_pose=object_pose, resume=resume, trial_timeout_s=trial_timeout_s, record=record,
-        tree_options=tree_options, backend=backend, address=address,
+        tree_options=tree_options, backend=backend, address=address, fault=fault,
     )
     return run_plan(plan, on_result=on_result, progress=progress)
 
@@ -966,11 +973,14 @@ def _execute(
 ) -> dict[str, Any]:
     from tqdm import tqdm
 
+    # Paths a worker reads are absolute: a Ray worker's folder is not this process's.
+    task_arg = str(Path(plan.task_arg).resolve()) if Path(plan.task_arg).is_file() else plan.task_arg
+
     def spec(run: _Run, seed: int, recorded: bool) -> TrialSpec:
         asset = assets[seed]
         return TrialSpec(
-            plan.task_arg, run.tree, run.stage, seed, str(asset.directory), asset.name, plan.config["start_pose"],
-            plan.tree_options, str(run.recording(seed).resolve()) if recorded else None,
+            task_arg, run.tree, run.stage, seed, str(asset.directory.resolve()), asset.name, plan.config["start_pose"],
+            plan.tree_options, str(run.recording(seed).resolve()) if recorded else None, plan.config["fault"],
         )
 
     # A job is (run, seed, records_only); a recording-only job re-runs a finished trial to record it.
