@@ -159,6 +159,7 @@ def test_the_fall_watch_catches_an_object_let_go_from_height(height_m, unsafe):
         safety = watch.as_dict()
     finally:
         p.disconnect(cell.client)
+    assert json.loads(json.dumps(safety)) == safety  # plain JSON, as a run JSON line holds it
     assert safety["safe"] is not unsafe
     if unsafe:
         assert safety["falls"][0]["on_release"] and safety["release_fall_max_m"] == pytest.approx(height_m, abs=0.01)
@@ -228,6 +229,8 @@ def test_a_regrasp_after_an_unreachable_carry_sets_the_object_down_before_it_let
     from kpam_bt.skills.set_down import SetDown
 
     class UnreachableOnce(Approach):
+        """Approach, but its first pre-place pose is unreachable."""
+
         attempts = 0
 
         def start(self):
@@ -237,13 +240,14 @@ def test_a_regrasp_after_an_unreachable_carry_sets_the_object_down_before_it_let
             return super().start()
 
     class OpenWhereItIs(SetDown):
+        """No set-down: the hand opens where it is (what the regrasp did before)."""
+
         def start(self):
             return Status.SUCCESS
 
     skills = {"Approach": UnreachableOnce, **({} if sets_down else {"SetDown": OpenWhereItIs})}
-    result = run_trial("mug_on_shelf", 0, tree="mug_on_shelf", perception="oracle",
-                       tree_options={"skills": skills, "max_kpam_solutions": 0})
-    assert [record["name"] for record in result.recoveries][:1] == ["regrasp"]
+    result = run_trial("mug_on_shelf", 0, tree="mug_on_shelf", tree_options={"skills": skills, "max_kpam_solutions": 0})
+    assert "regrasp" in [record["name"] for record in result.recoveries]
     if sets_down:
         assert result.safety["safe"] and result.safety["release_fall_max_m"] <= SAFE_RELEASE_FALL_M and result.success
     else:

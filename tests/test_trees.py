@@ -106,6 +106,9 @@ def test_every_tree_succeeds_without_recovery_when_nothing_goes_wrong(tree):
         ("Approach", E.UNREACHABLE, "other kPAM solution"),
         ("Place", E.UNREACHABLE, "other kPAM solution"),
         ("RePerceive", E.UNREACHABLE, "other kPAM solution"),
+        ("PlanGrasp", E.NO_GRASP, "look again"),
+        ("Grasp", E.COLLISION, "look again"),
+        ("Place", E.COLLISION, "look again"),
     ],
 )
 def test_each_recovery_fires_on_its_error_code_and_the_trial_still_succeeds(skill, code, expected):
@@ -118,7 +121,7 @@ def test_each_recovery_fires_on_its_error_code_and_the_trial_still_succeeds(skil
 @pytest.mark.parametrize(
     ("skill", "code"),
     [
-        ("SolveKpam", E.INFEASIBLE), ("PlanGrasp", E.NO_GRASP), ("Place", E.COLLISION), ("Grasp", E.TIMEOUT),
+        ("SolveKpam", E.INFEASIBLE), ("Grasp", E.TIMEOUT),
         ("SolveKpam", E.LOW_CONFIDENCE), ("PlanGrasp", E.LOW_CONFIDENCE),  # below their own thresholds: no view helps now
     ],
 )
@@ -176,8 +179,9 @@ def test_a_failed_grasp_reperceives_and_regrasps_with_the_next_candidate():
     result = run("mug_on_rack", {"Grasp": [R, R, E.GRASP_FAILED]}, log)
     assert result.success
     assert fired(result) == [("regrasp", E.GRASP_FAILED)]
-    actions = [name for name, event in log if event == "update" and name in ("Open gripper", "Back off", "Grasp")]
-    assert actions == ["Grasp", "Grasp", "Grasp", "Open gripper", "Back off", "Grasp"]
+    moves = ("Set down what the hand holds", "Open gripper", "Back off", "Grasp")
+    actions = [name for name, event in log if event == "update" and name in moves]
+    assert actions == ["Grasp", "Grasp", "Grasp", "Set down what the hand holds", "Open gripper", "Back off", "Grasp"]
     assert updates(log, "Perceive") == updates(log, "SolveKpam") == updates(log, "PlanGrasp") == 2
     assert Blackboard.get("/" + keys.GRASP_INDEX) == 1
     assert ("Grasp", "terminate FAILURE") in log

@@ -168,18 +168,16 @@ class Slip(Injection):
     pinched object swings), in a direction the seed draws."""
 
     def after_step(self) -> None:
-        from kpam_bt.transforms import make_X
+        from scipy.spatial.transform import Rotation
+
+        from kpam_bt.transforms import inv, make_X
 
         if self.fired or not self.carried():
             return
-        X_WT = self.cell.robot.X_WT()
+        X_WT = self.cell.robot.X_WT()  # its y axis is the fingers' closing axis, its origin between the pads
         angle = np.radians(self.spec.param) * self.rng.choice([-1.0, 1.0])
-        axis_W = X_WT[:3, 1]
-        K = np.array([[0, -axis_W[2], axis_W[1]], [axis_W[2], 0, -axis_W[0]], [-axis_W[1], axis_W[0], 0]])
-        R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
-        pivot_W = X_WT[:3, 3]
-        X_WO = self.cell.X_WO()
-        self.move_object(make_X(R @ X_WO[:3, :3], pivot_W + R @ (X_WO[:3, 3] - pivot_W)))
+        turn_T = make_X(Rotation.from_rotvec([0.0, angle, 0.0]).as_matrix())
+        self.move_object(X_WT @ turn_T @ inv(X_WT) @ self.cell.X_WO())
         self.note(f"object turned {np.degrees(angle):.0f} deg in the hand about the fingers' axis")
 
 

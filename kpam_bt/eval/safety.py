@@ -36,16 +36,16 @@ class FallWatch:
         self.falls: list[dict[str, Any]] = []
         self._widths: deque[float] = deque(maxlen=max(2, round(OPENING_WINDOW_S / cell.time_step_s)))
         self._falling_from: tuple[float, float, bool] | None = None  # (start_s, z, on_release)
-        self._last_supported_z = cell.X_WO()[2, 3]
+        self._last_supported_z = float(cell.X_WO()[2, 3])
 
     def __call__(self) -> None:
         cell = self.cell
         width = cell.robot.gripper_width()
         self._widths.append(width)
-        z = cell.X_WO()[2, 3]
+        z = float(cell.X_WO()[2, 3])
         touching = bool(p.getContactPoints(bodyA=cell.bodies["object"], physicsClientId=cell.client))
         if not touching and self._falling_from is None:
-            on_release = width - min(self._widths) > OPENING_M
+            on_release = bool(width - min(self._widths) > OPENING_M)
             self._falling_from = (cell.sim_time_s, self._last_supported_z, on_release)
         elif touching and self._falling_from is not None:
             start_s, z_from, on_release = self._falling_from
