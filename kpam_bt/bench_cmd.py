@@ -12,6 +12,7 @@ BENCHMARKS = {
     "trial": "kpam_bt.eval.bench",
     "perception": "kpam_bt.perception.bench",
     "collision": "kpam_bt.eval.collision_bench",
+    "trajectory": "kpam_bt.motion.trajectory_bench",
 }
 
 

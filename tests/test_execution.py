@@ -1,9 +1,7 @@
-"""Trajectory execution through the robot interface: tracking, pre-emption, speed, and collisions
+"""Trajectory execution through the robot interface: tracking, pre-emption, and collisions
 decided from the external-torque estimate alone (no contact query), outside expected contact."""
 
 from __future__ import annotations
-
-import time
 
 import numpy as np
 import pybullet as p
@@ -76,18 +74,15 @@ def test_trajectory_is_tracked_to_the_goal_with_no_external_torque(cell, robot):
     assert status.collision is None and status.peak_torque_ratio < 1e-3  # nothing touched, nothing sensed
 
 
-def test_advance_is_bounded_and_reports_speed(robot):
+def test_advance_is_bounded(robot):
+    # How fast it steps is `kpam-bt bench trial`'s to measure (physics, estimator, detector), not a unit test's.
     trajectory = trajectory_through_waypoints([Q_HOME, Q_AWAY], LIMITS, 0.5)
     execution = TrajectoryExecution(robot, trajectory)
-    start = time.perf_counter()
     status = execution.advance(TICK_STEPS)
     assert status.state is ExecutionState.RUNNING
     assert status.sim_time_s == pytest.approx(TICK_STEPS * robot.control_period_s)
-    status, ticks = _run(execution)
-    steps_per_s = ticks * TICK_STEPS / (time.perf_counter() - start)
-    print(f"execution: {steps_per_s:.0f} control steps per second")
+    status, _ = _run(execution)
     assert status.state is ExecutionState.DONE
-    assert steps_per_s > 1000
 
 
 def test_a_trajectory_that_does_not_start_at_the_arm_is_refused(robot):

@@ -1,4 +1,5 @@
-"""Joint trajectories: limits respected (measured numerically), waypoints reached, joints synchronised."""
+"""Joint trajectories: limits respected (measured numerically), waypoints reached, joints synchronised; dense paths
+timed time-optimally (TOPP-RA): faster than one trapezoid where the path bends sharply in one place, the same geometry."""
 
 from __future__ import annotations
 
@@ -97,3 +98,52 @@ def test_concatenation_runs_pieces_back_to_back():
 def test_bad_speed_fraction_is_refused():
     with pytest.raises(ValueError):
         trajectory_through_waypoints([np.zeros(7), np.ones(7)], LIMITS, 1.5)
+
+
+def _kinked_path(points: int = 40) -> np.ndarray:
+    """A joint path like a tool line near a wrist singularity: smooth, but joints 4 and 6 swing fast over a short stretch."""
+    s = np.linspace(0.0, 1.0, points)[:, None]
+    swing = np.tanh((s - 0.6) / 0.03)
+    return np.hstack([0.3 * s, 0.2 * s, -0.1 * s, -1.8 + 0.4 * swing, 0.1 * s, 1.6 - 0.5 * swing, 0.2 * s])
+
+
+@pytest.mark.parametrize("speed_fraction", [1.0, 0.5, 0.25])
+def test_random_smooth_paths_respect_the_limits(speed_fraction):
+    rng = np.random.default_rng(3)
+    limits = LIMITS.scaled(speed_fraction)
+    s = np.linspace(0.0, 1.0, 30)[:, None]
+    for _ in range(3):
+        a, b, c = rng.uniform(-1.0, 1.0, size=(3, 7))
+        path = a * s + b * np.sin(3 * s) + c * s**3
+        _, q, qd, qdd = _measured(trajectory_along_path(path, LIMITS, speed_fraction))
+        assert np.all(np.abs(qd).max(axis=0) <= np.array(limits.velocity_rad_s) * (1 + 1e-9))
+        assert np.all(np.abs(qdd).max(axis=0) <= np.array(limits.acceleration_rad_s2) * (1 + 1e-6))
+        np.testing.assert_allclose(qd[0], 0.0, atol=1e-12)
+        np.testing.assert_allclose(qd[-1], 0.0, atol=1e-9)
+        np.testing.assert_allclose(q[-1], path[-1], atol=1e-9)
+
+
+def test_a_sharp_bend_slows_only_its_stretch():
+    path = _kinked_path()
+    fast = trajectory_along_path(path, LIMITS, 0.5)
+    slow = trajectory_along_path(path, LIMITS, 0.5, timing="trapezoid")
+    limits = LIMITS.scaled(0.5)
+    for trajectory in (fast, slow):
+        _, _, qd, qdd = _measured(trajectory)
+        assert np.all(np.abs(qd).max(axis=0) <= np.array(limits.velocity_rad_s) * (1 + 1e-9))
+        assert np.all(np.abs(qdd).max(axis=0) <= np.array(limits.acceleration_rad_s2) * (1 + 1e-6))
+    assert fast.duration_s < 0.5 * slow.duration_s
+    # Away from the bend some joint runs at its velocity or acceleration limit: the profile is not slowed everywhere.
+    _, _, qd, qdd = _measured(fast)
+    near_limit = np.maximum(np.abs(qd[:-1]) / limits.velocity_rad_s, np.abs(qdd) / limits.acceleration_rad_s2).max(axis=1)
+    assert near_limit.max() > 0.95
+
+
+def test_the_geometry_is_the_spline_through_the_points():
+    path = _kinked_path()
+    fast = trajectory_along_path(path, LIMITS, 0.5)
+    slow = trajectory_along_path(path, LIMITS, 0.5, timing="trapezoid")
+    np.testing.assert_allclose(fast.path_samples(0.01), slow.path_samples(0.01), atol=1e-12)
+    _, q, _, _ = _measured(fast)
+    distance_to_points = np.min(np.linalg.norm(q[:, None, :] - path[None, :, :], axis=2), axis=0)
+    assert distance_to_points.max() < 0.5 * np.linalg.norm(LIMITS.velocity_rad_s) * DT_S  # within half a clock tick

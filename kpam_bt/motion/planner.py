@@ -3,8 +3,11 @@
 `plan_motion` first tries the manipulation planner's usual shape: lift the tool straight up to a
 safe height (the hand and the held object clearance_m above the highest obstacle), move over in
 joint space, descend straight down to the goal (the descent is solved upwards from q_goal and
-reversed, so it ends exactly at q_goal). Every piece is checked against what the path checker knows
-(the known scene and the obstacles perception set on it); if one collides, a bounded RRT-Connect
+reversed, so it ends exactly at q_goal). The three run as one smooth, time-optimally timed pass
+(a spline through the lift, the move over sampled every `move_sample_rad`, and the descent), or,
+where its rounded corners collide, as three pieces that stop at the corners. Every candidate is
+checked as it will run against what the path checker knows (the known scene and the obstacles
+perception set on it); if both collide, a bounded RRT-Connect
 in joint space (Kuffner and LaValle, 2000) searches from q_start to q_goal, and its path is
 shortcut. A motion that is still in collision is never returned: NoPathFound carries the collision
 report of the direct attempt.
@@ -12,6 +15,7 @@ report of the direct attempt.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -40,7 +44,9 @@ class NoPathFound(KpamBtError):
 @dataclass(frozen=True)
 class PlannerConfig:
     clearance_m: float = 0.05  # moving over, the hand and held object stay this far above the highest obstacle
-    speed_fraction: float = 0.5
+    speed_fraction: float = 0.8  # of the joint limits, the hand empty (the arm tracks within 0.01 rad even at 1.0)
+    holding_speed_fraction: float = 0.5  # carrying an object: gentler on the grasp and on the held load's torque estimate
+    move_sample_rad: float = 0.05  # lift-move-descend: the move over is sampled this finely (max over joints) for the spline
     rrt_step_rad: float = 0.25  # longest edge RRT-Connect adds (max over joints)
     rrt_max_iterations: int = 1500
     shortcut_attempts: int = 60
@@ -83,12 +89,13 @@ def plan_motion(
 ) -> MotionPlan:
     """A checked, timed motion from q_start to q_goal: direct if free, else lift-move-descend, else RRT-Connect."""
     checking = _Checking(checker, finger_width_m, allowances, attached)
+    speed = config.speed_fraction if attached is None else config.holding_speed_fraction
     q_start, q_goal = np.asarray(q_start, float), np.asarray(q_goal, float)
     direct = np.stack([q_start, q_goal])
     direct_result = checking.check(direct)
     if direct_result.collision_free:
-        return MotionPlan(trajectory_through_waypoints(direct, limits, config.speed_fraction), "direct", direct)
-    plan = _lift_move_descend(q_start, q_goal, checking, limits, config)
+        return MotionPlan(trajectory_through_waypoints(direct, limits, speed), "direct", direct)
+    plan = _lift_move_descend(q_start, q_goal, checking, limits, speed, config)
     if plan is not None:
         return plan
     limits_rad = panda_model().arm_limits
@@ -99,7 +106,7 @@ def plan_motion(
             direct_result,
         )
     path = shortcut(path, checking.free, rng, config.shortcut_attempts)
-    return MotionPlan(trajectory_through_waypoints(path, limits, config.speed_fraction), "rrt-connect", path)
+    return MotionPlan(trajectory_through_waypoints(path, limits, speed), "rrt-connect", path)
 
 
 def _lift_move_descend(
@@ -107,6 +114,7 @@ def _lift_move_descend(
     q_goal: np.ndarray,
     checking: _Checking,
     limits: JointSpeedLimits,
+    speed_fraction: float,
     config: PlannerConfig,
 ) -> MotionPlan | None:
     X_start, X_goal = panda_model().fk(q_start, TOOL_FRAME), panda_model().fk(q_goal, TOOL_FRAME)
@@ -121,17 +129,25 @@ def _lift_move_descend(
         descent = plan_cartesian_line(X_goal, X_goal_up, q_goal, TOOL_FRAME, config.cartesian).q[::-1]
     except CartesianPathError:
         return None
-    trajectory = concatenate(
-        [
-            trajectory_along_path(lift, limits, config.speed_fraction),
-            trajectory_through_waypoints([lift[-1], descent[0]], limits, config.speed_fraction),
-            trajectory_along_path(descent, limits, config.speed_fraction),
-        ]
-    )
-    executed_path = trajectory.path_samples(checker.config.max_step_rad)  # the splines as they will run
-    if not checking.free(executed_path):
-        return None
-    return MotionPlan(trajectory, "lift-move-descend", executed_path)
+    gap = float(np.max(np.abs(descent[0] - lift[-1])))
+    over = np.linspace(lift[-1], descent[0], max(2, math.ceil(gap / config.move_sample_rad) + 1))
+    for trajectory in (
+        # One smooth pass, no stop at the top of the lift or of the descent; where its rounded corners
+        # collide, the three pieces stopping at the corners.
+        lambda: trajectory_along_path(np.vstack([lift, over[1:-1], descent]), limits, speed_fraction),
+        lambda: concatenate(
+            [
+                trajectory_along_path(lift, limits, speed_fraction),
+                trajectory_through_waypoints([lift[-1], descent[0]], limits, speed_fraction),
+                trajectory_along_path(descent, limits, speed_fraction),
+            ]
+        ),
+    ):
+        timed = trajectory()
+        executed_path = timed.path_samples(checker.config.max_step_rad)  # the splines as they will run
+        if checking.free(executed_path):
+            return MotionPlan(timed, "lift-move-descend", executed_path)
+    return None
 
 
 def _steer(q_from: np.ndarray, q_to: np.ndarray, step_rad: float) -> np.ndarray:

@@ -1,23 +1,26 @@
 """Time-parameterised joint trajectories for the Panda, within its velocity and acceleration limits.
 
 A trajectory is a chain of pieces. Each piece is a geometric path q(s), s in [0, 1], timed by a
-trapezoidal profile s(t) that starts and ends at rest, so every joint starts and arrives together:
+path speed profile s(t) that starts and ends at rest:
 
     qd(t)  = q'(s) sd(t)
     qdd(t) = q''(s) sd(t)^2 + q'(s) sdd(t)
 
-With |sd| <= V and |sdd| <= A, joint i stays within its limits when, over the whole piece,
-
-    max|q_i'| V <= v_i    and    max|q_i''| V^2 + max|q_i'| A <= a_i,
-
-which is how V and A are chosen (exactly for straight segments, where q'' = 0).
-
-Two kinds of path:
+Two kinds of path, each with the fastest profile for it:
 - `trajectory_through_waypoints`: straight joint-space segments, stopping at every waypoint
-  (sparse waypoints: pregrasp moves, lift-move-descend, planner output). The executed path is
-  exactly the polyline a collision checker sees.
+  (sparse waypoints: direct moves, planner output). A straight segment at rest at both ends is
+  fastest with a trapezoid (`TrapezoidScaling`): accelerate at A, cruise at V, decelerate, with
+  max|q_i'| V <= v_i and max|q_i'| A <= a_i for the joint that moves most against its limits.
+  The executed path is exactly the polyline a collision checker sees.
 - `trajectory_along_path`: one C2 cubic spline through a dense joint path with no stops (a
-  Cartesian straight line solved by IK every few millimetres).
+  Cartesian straight line solved by IK every few millimetres; lift-move-descend as one motion),
+  timed time-optimally by TOPP-RA (`kpam_bt.motion.time_optimal`): the speed is limited only
+  where the path bends. ``timing="trapezoid"`` instead times the whole spline with one
+  trapezoid whose V and A satisfy the limits at the path's worst point,
+
+      max|q_i'| V <= v_i    and    max|q_i''| V^2 + max|q_i'| A <= a_i,
+
+  which is what every spline got before (kept for `kpam-bt bench trajectory`).
 """
 
 from __future__ import annotations
@@ -26,11 +29,15 @@ import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 
 from kpam_bt.motion.kinematics import ARM_JOINT_NAMES, panda_urdf_path
+from kpam_bt.motion.time_optimal import TimeOptimalScaling
+
+Timing = Literal["time_optimal", "trapezoid"]  # how a spline is timed (a straight segment always by its trapezoid)
 
 # Franka Emika's datasheet (Panda, joint space): maximum joint accelerations [rad/s^2].
 PANDA_ACCELERATION_LIMITS_RAD_S2 = (15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0)
@@ -154,14 +161,20 @@ class SplinePath:
 
 @dataclass(frozen=True)
 class TrajectoryPiece:
-    """One path timed by one rest-to-rest trapezoid, starting at start_s on the trajectory's clock."""
+    """One path timed rest to rest, starting at start_s on the trajectory's clock."""
 
     path: LinearPath | SplinePath
-    scaling: TrapezoidScaling
+    scaling: TrapezoidScaling | TimeOptimalScaling
     start_s: float
 
     @classmethod
-    def timed(cls, path: LinearPath | SplinePath, limits: JointSpeedLimits, start_s: float) -> TrajectoryPiece:
+    def timed(
+        cls, path: LinearPath | SplinePath, limits: JointSpeedLimits, start_s: float, timing: Timing = "time_optimal"
+    ) -> TrajectoryPiece:
+        """A straight segment by its trapezoid; a spline time-optimally (or by one trapezoid, `timing`)."""
+        if isinstance(path, SplinePath) and timing == "time_optimal":
+            scaling = TimeOptimalScaling.fit(path.spline, np.asarray(limits.velocity_rad_s), np.asarray(limits.acceleration_rad_s2))
+            return cls(path, scaling, start_s)
         return cls(path, _fit_scaling(*path.derivative_bounds(), limits), start_s)
 
     @property
@@ -234,13 +247,15 @@ def trajectory_through_waypoints(
     return JointTrajectory(q[0], tuple(pieces))
 
 
-def trajectory_along_path(path: np.ndarray | list, limits: JointSpeedLimits, speed_fraction: float = 0.5) -> JointTrajectory:
+def trajectory_along_path(
+    path: np.ndarray | list, limits: JointSpeedLimits, speed_fraction: float = 0.5, timing: Timing = "time_optimal"
+) -> JointTrajectory:
     """One smooth pass through a dense joint path (N, 7) without stopping at its points."""
     q = _as_waypoints(path)
     if len(q) == 1:
         return JointTrajectory(q[0], ())
     shape = LinearPath(q[0], q[1]) if len(q) == 2 else SplinePath.through(q)
-    return JointTrajectory(q[0], (TrajectoryPiece.timed(shape, limits.scaled(speed_fraction), 0.0),))
+    return JointTrajectory(q[0], (TrajectoryPiece.timed(shape, limits.scaled(speed_fraction), 0.0, timing),))
 
 
 def concatenate(trajectories: list[JointTrajectory]) -> JointTrajectory:
