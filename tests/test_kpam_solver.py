@@ -14,7 +14,7 @@ from kpam_bt.kpam.sampling import mug_keypoints_O, random_keypoints_W, shoe_keyp
 from kpam_bt.kpam import slsqp
 from kpam_bt.kpam.problem import keypoint_matrix
 from kpam_bt.kpam.slsqp import reference_problem, solve_slsqp
-from kpam_bt.kpam.solver import SolverSettings, _best_guess, _Model, initial_guess, solve_kpam, solve_problem
+from kpam_bt.kpam.solver import SolverSettings, _best_guess, _Model, _start, initial_guess, solve_kpam, solve_problem
 from kpam_bt.kpam.spec import (
     AxisAlignment,
     AxisOrthogonal,
@@ -292,7 +292,7 @@ def test_solution_reports_each_term():
     assert set(solution.residuals) == {t.where for t in task.kpam.terms}
     assert sum(solution.residuals[c.where] for c in task.kpam.costs) == pytest.approx(solution.cost, rel=1e-12)
     assert solution.residuals["constraints[0]"] == solution.max_violation
-    assert 0 < solution.solve_time_s < 1.0 and solution.iterations >= 1
+    assert 0 < solution.solve_time_s < 1.0 and solution.status == "optimal"
     with pytest.raises(AttributeError):
         solution.status = "optimal"  # frozen
     assert replace(solution, status="x").status == "x"
@@ -387,3 +387,19 @@ def test_the_mug_on_rack_fit_is_its_optimum():
         reference = solve_slsqp(reference_problem(task.kpam, keypoints, fixture_frames()), np.eye(4), analytic=True)
         if reference.success and reference.max_violation <= 1e-6:
             assert ours.cost <= reference.cost + 1e-9
+
+
+def test_the_newton_start_lowers_the_merit():
+    """The start's Newton steps on the cost keep only what lowers cost + violation; on the shoe (point
+    targets fitted, point-to-plane costs left to the roll) they mostly leave the best candidate for a
+    lower merit."""
+    problem = build_problem(load_task("shoe_on_rack").kpam, fixture_frames())
+    rng = np.random.default_rng(19)
+    lowered = 0
+    for _ in range(20):
+        model = _Model(problem, keypoint_matrix(problem, random_keypoints_W("shoe", rng)))
+        candidate = model.evaluate(_best_guess(problem, model))
+        start = _start(problem, model, SolverSettings())
+        assert start.cost + start.violation <= candidate.cost + candidate.violation
+        lowered += start.cost + start.violation < candidate.cost + candidate.violation
+    assert lowered >= 10

@@ -63,5 +63,5 @@ class ResidualPreference:
 def twist_about(xi: np.ndarray, center_W: np.ndarray) -> np.ndarray:
     """X_Wc exp6(xi) X_cW: the rigid motion of twist xi = (v, w) expressed at the point c_W (4x4)."""
     M = pin.exp6(xi).homogeneous
-    M[:3, 3] += center_W - M[:3, :3] @ center_W
+    M[:3, 3] += center_W - M[:3, :3].dot(center_W)
     return M

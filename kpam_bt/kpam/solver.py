@@ -41,7 +41,7 @@ problems are tiny (6 unknowns, tens of rows), so a solve's time is the count of 
 (microseconds each), not arithmetic: the code keeps that count low (one product per
 evaluation, LAPACK called directly, Python floats for 3-vectors).
 
-Initial guess: see `initial_guesses`. A secondary preference is minimised afterwards, only along
+Initial guess: the best of `initial_guesses`, refined by Newton steps on the cost (`_start`). A secondary preference is minimised afterwards, only along
 the directions the spec leaves free (`_prefer`).
 """
 
@@ -69,6 +69,25 @@ _CERTIFY_AFTER_STEP = 3e-5  # [m, rad]: after an accepted step this small, try `
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 _ROW = 11  # outputs per row of `_Model.M`: Jacobian (6), value, u / size (3), delta
 _BOX_ROWS = np.concatenate([np.eye(6), -np.eye(6)])  # zeta <= box, -zeta <= box
+_U_ROWS = np.arange(7, 10)  # the outputs u / size of each row of `_Model.M`
+
+
+def _curvature_map() -> np.ndarray:
+    """The linear map (36, 12) from [a m] (3 x 4, row-major) to size times `_Model.curvature`:
+    1/2 [m]x between v and w, sym(a) - trace(a) I in w."""
+    L = np.zeros((6, 6, 3, 4))
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):  # [m]x[i, j] = -m_k, [m]x[j, i] = m_k
+        for row, column, sign in ((i, 3 + j, -0.5), (j, 3 + i, 0.5), (3 + j, i, -0.5), (3 + i, j, 0.5)):
+            L[row, column, k, 3] = sign
+    for i in range(3):
+        for j in range(3):
+            L[3 + i, 3 + j, i, j] += 0.5
+            L[3 + i, 3 + j, j, i] += 0.5
+        L[3 + i, 3 + i, range(3), range(3)] -= 1.0
+    return L.reshape(36, 12)
+
+
+_CURVATURE_MAP = _curvature_map()
 
 
 def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
@@ -210,38 +229,40 @@ class _Model:
         if b is None:
             b = problem.workspace["compiled"] = _Compiled(problem)
         self.b, self.p, self.P = b, problem, P
-        points = b.keypoint_map @ P  # see `_Compiled.keypoint_map`
+        points = b.keypoint_map.dot(P)  # see `_Compiled.keypoint_map`
         X, Xt, pivot_O, mean = points[: b.K], points[b.K: 2 * b.K], points[2 * b.K], points[2 * b.K + 1]
         self.guess_points = points[2 * b.K + 2:]
         if b.has_units:
             axes = X[b.unit_rows]
-            squares = (axes * axes) @ np.ones(3)
+            squares = (axes * axes).sum(axis=1)
             if min(squares.tolist()) < 1e-18:
                 raise KeypointsError("keypoints: an axis of the spec joins two keypoints at the same position")
             X[b.unit_rows] = axes / np.sqrt(squares)[:, None]
         self.X = X
         mean_square = float(np.vdot(P, P)) / len(P)
+        m0, m1, m2 = mean.tolist()
         # Jacobians are taken in the scaled twist zeta = xi / scale = (v, size w), size the keypoints'
         # RMS spread: every coordinate is metres of keypoint motion, which conditions the QP.
-        self.size_m = max(math.sqrt(max(mean_square - float(mean @ mean), 0.0)), 0.01)
-        self.scale = np.array([1.0, 1.0, 1.0, 1.0 / self.size_m, 1.0 / self.size_m, 1.0 / self.size_m])
+        self.size_m = max(math.sqrt(max(mean_square - (m0 * m0 + m1 * m1 + m2 * m2), 0.0)), 0.01)
+        inverse_size = 1.0 / self.size_m
+        self.scale = np.array([1.0, 1.0, 1.0, inverse_size, inverse_size, inverse_size])
         K = b.K
         if b.has_units:
             Xt[b.unit_rows] = X[b.unit_rows]
-        Xt *= 1.0 / self.size_m
+        Xt *= inverse_size
         M = b.M_template.copy()  # [output, a, j]: the coefficient of T[a, j]
         rows = M[: _ROW * K].reshape(K, _ROW, 4, 4)
         np.multiply(b.sS[:, :, :, None], Xt[:, None, None, :], out=rows[:, 3:6, :3, :3])
-        np.multiply(_EYE4[None, :3, :3, None], Xt[:, None, None, :], out=rows[:, 7:10, :3, :3])
+        rows[:, _U_ROWS, _U_ROWS - 7, :3] = Xt[:, None, :]  # u / size = R (x - delta p_c) / size
         np.multiply(b.sN[:, :, None], X[:, None, :], out=rows[:, 6, :3, :3])
         M[b.center_rows, b.center_axes, :3] = pivot_O
         self.M = M.reshape(b.n_out, 16)
 
     def evaluate(self, T: np.ndarray) -> _Iterate:
         b = self.b
-        e = _Iterate(T, self.M @ T.ravel(), b.K)
+        e = _Iterate(T, self.M.dot(T.ravel()), b.K)
         r = e.out[b.cost_values]
-        e.cost = float(r @ r)
+        e.cost = float(r.dot(r))
         values = e.out[b.constraint_values].tolist()
         e.violation = sum(map(abs, values[: b.Q])) + sum(v for v in values[b.Q:] if v > 0.0)
         if b.nonlinear:
@@ -256,21 +277,9 @@ class _Model:
         delta (v + 1/2 w x v), so n . (...) has the Hessian 1/2 (n u^T + u n^T) - (n . u) I in w
         and 1/2 delta [n]x between v and w (u = R (x - delta p_c)).
         """
-        # [sum w n u^T / size, sum w delta n] (the rows' scale is in sN)
-        (a00, a01, a02, m0), (a10, a11, a12, m1), (a20, a21, a22, m2) = (
-            (self.b.sN_T * weights) @ e.E[:, 7:]).tolist()
-        k, q = 0.5 / self.size_m, 1.0 / self.size_m
-        m0, m1, m2 = k * m0, k * m1, k * m2  # 1/2 [m]x / size between v and w
-        trace = a00 + a11 + a22
-        s01, s02, s12 = 0.5 * (a01 + a10), 0.5 * (a02 + a20), 0.5 * (a12 + a21)
-        return np.array([
-            [0.0, 0.0, 0.0, 0.0, -m2, m1],
-            [0.0, 0.0, 0.0, m2, 0.0, -m0],
-            [0.0, 0.0, 0.0, -m1, m0, 0.0],
-            [0.0, m2, -m1, q * (a00 - trace), q * s01, q * s02],
-            [-m2, 0.0, m0, q * s01, q * (a11 - trace), q * s12],
-            [m1, -m0, 0.0, q * s02, q * s12, q * (a22 - trace)],
-        ])
+        # [a m] = [sum w n u^T / size, sum w delta n] (the rows' scale is in sN), mapped by `_CURVATURE_MAP`
+        am = (self.b.sN_T * weights).dot(e.E[:, 7:])
+        return (_CURVATURE_MAP.dot(am.ravel()) * (1.0 / self.size_m)).reshape(6, 6)
 
     def _nonlinear(self, E: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
         """The norm and absolute-value inequalities h <= 0, their Jacobian, the norms' curvature
@@ -312,7 +321,7 @@ class _Model:
 
     def twist(self, zeta: np.ndarray, e: _Iterate) -> np.ndarray:
         """e's transform moved by the scaled twist zeta about e's centre."""
-        return twist_about(zeta * self.scale, e.c) @ e.T
+        return twist_about(zeta * self.scale, e.c).dot(e.T)
 
     def merits(self, Ts: np.ndarray, rho: float) -> np.ndarray:
         """The merit cost + rho * violation of each of the (n, 4, 4) transforms `Ts`, in one pass."""
@@ -351,11 +360,11 @@ def _rigid_fit(model: _Model) -> tuple[np.ndarray, float, np.ndarray]:
     points are collinear) and the targets' principal direction (the axis a poorly determined fit
     rolls about)."""
     U, sigma, Vt, _ = dgesdd(model.guess_points[:3])
-    R = U @ Vt
+    R = U.dot(Vt)
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
     if r00 * (r11 * r22 - r12 * r21) - r01 * (r10 * r22 - r12 * r20) + r02 * (r10 * r21 - r11 * r20) < 0.0:
         U[:, 2] = -U[:, 2]  # a reflection: flip the weakest direction
-        R = U @ Vt
+        R = U.dot(Vt)
     sigma_0, sigma_1, _ = sigma.tolist()
     return _transform(R, model.b.fit_target, model.guess_points[3]), sigma_1 / max(sigma_0, 1e-300), U[:, 0]
 
@@ -469,19 +478,19 @@ def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
         return guesses[0] if len(guesses) == 1 else guesses[int(np.argmin(model.merits(guesses, 1.0)))]
     T, line, center = roll
     b = model.b
-    V = (_roll_generators(line, center) @ T).reshape(3, 16)  # T's coefficients of 1, sin, 1 - cos
-    coefficients = V @ model.M.T  # (3, outputs)
+    V = _roll_generators(line, center).dot(T).reshape(3, 16)  # T's coefficients of 1, sin, 1 - cos
+    coefficients = V.dot(model.M.T)  # (3, outputs)
     if b.nonlinear:
-        merits = model.merit_rows(_ROLL_BASIS.T @ coefficients, 1.0)
+        merits = model.merit_rows(_ROLL_BASIS.T.dot(coefficients), 1.0)
         cost_form = None
     else:  # the cost is the quadratic form beta^T Q beta in the basis beta
         cost_rows = coefficients[:, b.cost_values]
-        cost_form = cost_rows @ cost_rows.T
-        merits = _ROLL_PRODUCTS @ cost_form.ravel()
+        cost_form = cost_rows.dot(cost_rows.T)
+        merits = _ROLL_PRODUCTS.dot(cost_form.ravel())
         if b.Q:
-            merits += np.abs(_ROLL_BASIS.T @ coefficients[:, b.eq_values]) @ np.ones(b.Q)
+            merits += np.abs(_ROLL_BASIS.T.dot(coefficients[:, b.eq_values])).sum(axis=1)
         if b.I:
-            merits += np.maximum(_ROLL_BASIS.T @ coefficients[:, b.ineq_values], 0.0) @ np.ones(b.I)
+            merits += np.maximum(_ROLL_BASIS.T.dot(coefficients[:, b.ineq_values]), 0.0).sum(axis=1)
     merit_list = merits.tolist()
     at = min(merit_list)
     best = merit_list.index(at)
@@ -492,20 +501,66 @@ def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
         angle = (best + 0.5 * (before - after) / curvature) * _ROLL_STEP_RAD
         refined = np.array([1.0, math.sin(angle), 1.0 - math.cos(angle)])
         if cost_form is None:
-            merit = model.merit_rows((refined @ coefficients)[None], 1.0)[0]
+            merit = model.merit_rows(refined.dot(coefficients)[None], 1.0)[0]
         else:
             beta = refined.tolist()
-            constraint_values = (refined @ coefficients[:, b.constraint_values]).tolist()
+            constraint_values = refined.dot(coefficients[:, b.constraint_values]).tolist()
             merit = (sum(q * beta[i] * beta[j] for (i, j), q in zip(_PAIRS, cost_form.ravel().tolist()))
                      + sum(map(abs, constraint_values[: b.Q])) + sum(v for v in constraint_values[b.Q:] if v > 0.0))
         if merit < at:
             basis = refined
-    return (basis @ V).reshape(4, 4)
+    return basis.dot(V).reshape(4, 4)
 
 
-def initial_guess(problem: KpamProblem, keypoints_W: Mapping[str, Sequence[float] | np.ndarray]) -> np.ndarray:
-    """The start the solver uses: the candidate of `initial_guesses` with the lowest merit (4x4)."""
-    return _best_guess(problem, _Model(problem, keypoint_matrix(problem, keypoints_W)))
+def _newton(model: _Model, e: _Iterate, H: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """H plus the rows' second-order terms weighted by `weights` (`_Model.curvature`) where that
+    sum is positive definite, else H."""
+    H_newton = H + model.curvature(e, weights)
+    return H_newton if dpotrf(H_newton)[1] == 0 else H
+
+
+_NEWTON_STARTS = 2  # Newton steps on the cost that refine a start which is not the optimum
+
+
+def _start(problem: KpamProblem, model: _Model, settings: SolverSettings) -> _Iterate:
+    """The SQP's first iterate: the best candidate (`_best_guess`) refined by up to `_NEWTON_STARTS`
+    Newton steps on the cost alone, unless that candidate is the optimum (`_Compiled.fit_is_optimum`).
+
+    The candidates fit the point targets and leave the other costs to the roll (the shoe's
+    point-to-plane terms pull its optimum a millimetre or so off the fit), so the SQP would spend
+    its first QPs on the cost. One Newton step costs an evaluation and a 6 x 6 solve: the
+    Hessian is Gauss-Newton plus the residuals' curvature where positive definite (as in
+    `_sqp`), the constraints are left out, and a step is kept only when it stays inside the
+    SQP's first trust region and lowers the SQP's first merit, cost + |g|_1 + |h|_+.
+    """
+    e = model.evaluate(np.ascontiguousarray(_best_guess(problem, model)))
+    b = model.b
+    if b.fit_is_optimum:
+        return e
+    weights = b.row_weights
+    weights[b.C:] = 0.0  # no constraint's curvature: their multipliers are the SQP's to find
+    damping = settings.damping * _EYE6
+    for _ in range(_NEWTON_STARTS):
+        if e.cost <= 1e-24:
+            break
+        Jr_r = e.E[: b.C, :7]
+        normal = Jr_r.T.dot(Jr_r)
+        H = 2.0 * normal[:6, :6] + damping
+        weights[: b.C] = 2.0 * Jr_r[:, 6]
+        zeta = _solve(_newton(model, e, H, weights), -2.0 * normal[:6, 6])
+        if zeta is None or max(map(abs, zeta.tolist())) > settings.trust_radius_m:
+            break
+        trial = model.evaluate(model.twist(zeta, e))
+        if trial.cost + trial.violation >= e.cost + e.violation:
+            break
+        e = trial
+    return e
+
+
+def initial_guess(problem: KpamProblem, keypoints_W: Mapping[str, Sequence[float] | np.ndarray],
+                  settings: SolverSettings = DEFAULT_SETTINGS) -> np.ndarray:
+    """The start the solver uses (`_start`, 4x4)."""
+    return _start(problem, _Model(problem, keypoint_matrix(problem, keypoints_W)), settings).T
 
 
 class _QP:
@@ -587,16 +642,19 @@ def _kkt_guess(H: np.ndarray, grad: np.ndarray, Jg: np.ndarray, g: np.ndarray, J
     n_eq, n_in = len(g), len(h)
     box_list = box.tolist()
     working = list(working)
+    fixed = [-v for v in grad.tolist()] + [-v for v in g.tolist()]  # the right-hand side without held rows
+    rows = bounds = None  # every constraint row (equalities first) and each inequality's bound, once needed
     for _ in range(4):
         if working:
-            held_rows = Jh[working] if max(working) < n_in else np.concatenate([Jh, _BOX_ROWS])[working]
-            A = np.concatenate([Jg, held_rows]) if n_eq else held_rows
-            bounds = (-h).tolist() + box_list + box_list
-            rhs = np.array([-v for v in grad.tolist() + g.tolist()] + [bounds[i] for i in working])
+            if rows is None:
+                rows = np.concatenate([Jg, Jh, _BOX_ROWS])
+                bounds = [-v for v in h.tolist()] + box_list + box_list
+            A = rows[list(range(n_eq)) + [n_eq + i for i in working]]
+            rhs = np.array(fixed + [bounds[i] for i in working])
         else:
-            A, rhs = Jg, -np.concatenate([grad, g])
-        if len(A):
-            m = len(A)
+            A, rhs = Jg, np.array(fixed)
+        m = len(A)
+        if m:
             kkt = kkt_buffers.get(m)
             if kkt is None:
                 kkt = kkt_buffers[m] = np.zeros((6 + m, 6 + m))
@@ -612,7 +670,7 @@ def _kkt_guess(H: np.ndarray, grad: np.ndarray, Jg: np.ndarray, g: np.ndarray, J
             del working[held.index(min(held))]
             continue
         x_list = x.tolist()
-        slack = ((Jh @ x + h).tolist() if n_in else []) + [xi - bi for xi, bi in zip(x_list, box_list)] + [
+        slack = ((Jh.dot(x) + h).tolist() if n_in else []) + [xi - bi for xi, bi in zip(x_list, box_list)] + [
             -xi - bi for xi, bi in zip(x_list, box_list)]
         worst = max(slack)
         if worst > _KKT_GUESS_TOL:
@@ -631,9 +689,8 @@ def _kkt_guess(H: np.ndarray, grad: np.ndarray, Jg: np.ndarray, g: np.ndarray, J
 def _working_set(z: np.ndarray, n_in: int) -> list[int]:
     """The rows of `_kkt_guess`'s inequality block that a QP's multipliers z hold active."""
     values = z.tolist()
-    return ([i for i in range(n_in) if values[i] > _KKT_GUESS_TOL]
-            + [n_in + i for i in range(6) if values[n_in + i] > _KKT_GUESS_TOL]
-            + [n_in + 6 + i for i in range(6) if values[n_in + i] < -_KKT_GUESS_TOL])
+    return ([i for i, v in enumerate(values) if v > _KKT_GUESS_TOL]
+            + [n_in + 6 + i for i, v in enumerate(values[n_in:]) if v < -_KKT_GUESS_TOL])
 
 
 def _restore(model: _Model, e: _Iterate, settings: SolverSettings) -> _Iterate:
@@ -729,7 +786,7 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings,
     while True:
         Jg, g, Jh, h = model.constraints(e)
         Jr_r = e.E[: b.C, :7]
-        normal = Jr_r.T @ Jr_r  # [Jr r]^T [Jr r]: J^T J, J^T r (and r^T r)
+        normal = Jr_r.T.dot(Jr_r)  # [Jr r]^T [Jr r]: J^T J, J^T r (and r^T r)
         H = 2.0 * normal[:6, :6] + qp.damping
         if b.has_norm:  # the norm constraints' curvature, weighted by their last multipliers
             H += np.einsum("g,gab->ab", np.maximum(z[b.I: b.I + model.p.n_norm], 0.0), e.nonlinear[2])
@@ -741,9 +798,7 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings,
             if b.nonlinear:
                 row_weights[b.norm.start:] = e.nonlinear[3] * np.concatenate(
                     [np.repeat(z[b.I: b.I + model.p.n_norm], 3), z[b.I + model.p.n_norm:]])
-            H_newton = H + model.curvature(e, row_weights)
-            if dpotrf(H_newton)[1] == 0:
-                H = H_newton
+            H = _newton(model, e, H, row_weights)
         grad = 2.0 * normal[:6, 6]
         rotation_box = min(radius, rotation_cap)
         box = np.array([radius, radius, radius, rotation_box, rotation_box, rotation_box])
@@ -770,7 +825,7 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings,
         step = max(map(abs, (zeta * scale).tolist()))
         rho = max(rho, 2.0 * max(map(abs, y.tolist()), default=0.0), 2.0 * max(map(abs, z.tolist()), default=0.0))
         # The QP meets the linearised constraints, so the model's violation after the step is zero.
-        predicted = -(grad @ zeta + 0.5 * (zeta @ H @ zeta)) + rho * e.violation
+        predicted = -(grad.dot(zeta) + 0.5 * zeta.dot(H.dot(zeta))) + rho * e.violation
         merit = e.cost + rho * e.violation
         if predicted <= _NEGLIGIBLE * merit + 1e-20:  # a relative decrease the optimum is not worth
             if feasible:
@@ -805,11 +860,11 @@ def _converged(qp_solution: tuple[np.ndarray, np.ndarray, np.ndarray], normalise
     it is below `kkt_step_tol` with the Lagrangian's gradient below `kkt_tol`."""
     zeta, y, z = qp_solution
     step = max(map(abs, (zeta * scale).tolist()))
-    if step <= settings.step_tol and abs(float(grad @ zeta)) <= _NEGLIGIBLE * cost + 1e-20:
+    if step <= settings.step_tol and abs(float(grad.dot(zeta))) <= _NEGLIGIBLE * cost + 1e-20:
         return True
     if step > settings.kkt_step_tol:
         return False
-    lagrangian = grad + (Jg.T @ y + Jh.T @ z[: len(Jh)]) / normaliser
+    lagrangian = grad + (Jg.T.dot(y) + Jh.T.dot(z[: len(Jh)])) / normaliser
     return max(map(abs, (lagrangian * scale).tolist())) <= settings.kkt_tol
 
 
@@ -822,7 +877,7 @@ def _stationary(model: _Model, e: _Iterate, y: np.ndarray, z: np.ndarray, H: np.
     step, so this saves the QP that would only confirm a zero step."""
     Jg, _, Jh, h = model.constraints(e)
     Jr_r = e.E[: model.b.C, :7]
-    lagrangian = 2.0 * (Jr_r[:, :6].T @ Jr_r[:, 6]) + Jg.T @ y + Jh.T @ z
+    lagrangian = 2.0 * Jr_r[:, :6].T.dot(Jr_r[:, 6]) + Jg.T.dot(y) + Jh.T.dot(z)
     values = lagrangian.tolist()
     if max(abs(v * s) for v, s in zip(values, model.scale.tolist())) > settings.kkt_tol:
         return False
@@ -887,9 +942,10 @@ def solve_problem(
     """
     start_s = time.perf_counter()
     model = _Model(problem, keypoint_matrix(problem, keypoints_W))
-    T = np.array(initial_T, float) if initial_T is not None else _best_guess(problem, model)
-    e, status, iterations = _sqp(model, model.evaluate(np.ascontiguousarray(T)), _workspace_qp(problem, settings),
-                                 settings, at_fit=initial_T is None and model.b.fit_is_optimum)
+    e = (_start(problem, model, settings) if initial_T is None
+         else model.evaluate(np.ascontiguousarray(np.array(initial_T, float))))
+    e, status, iterations = _sqp(model, e, _workspace_qp(problem, settings), settings,
+                                 at_fit=initial_T is None and model.b.fit_is_optimum)
     if preference is not None and status == "optimal":
         e, more = _prefer(model, e, preference, settings)
         iterations += more
