@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast clean models
+.PHONY: demo test test-fast clean models bench
 
 $(STAMP): pyproject.toml $(wildcard plugins/*/pyproject.toml)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -22,6 +22,17 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# Every benchmark (README "Measured"), for people rather than CI: the `bench` extra (pydrake, large)
+# gets its own stamp so `make test` never pulls it, and `bench solver` then measures Drake too.
+BENCH_STAMP := $(VENV)/.installed-bench
+
+$(BENCH_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[bench]'
+	touch $(BENCH_STAMP)
+
+bench: $(BENCH_STAMP)
+	for b in solver ik cell trial perception collision; do $(BIN)/kpam-bt bench $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

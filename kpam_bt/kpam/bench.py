@@ -4,15 +4,18 @@ Per shipped task, N random keypoint sets (`kpam_bt.kpam.sampling`); each is solv
 on a problem built once, then by SciPy SLSQP from the same start twice: with SciPy's default
 finite-difference gradients (`slsqp`, the baseline `speedup_vs_slsqp` and `cost_gap_vs_slsqp`
 refer to) and with analytic gradients (`slsqp_analytic`, a stronger baseline); each SLSQP time
-includes building its reference problem and that start. Then by Drake when pydrake is installed.
-Solvers alternate problem by problem, so machine load hits all alike. A solve succeeds when it
+includes building its reference problem and that start. Then by Drake's default solver from that
+start when pydrake is installed (the `bench` extra; `speedup_vs_drake` and `cost_gap_vs_drake` in
+details). Solvers alternate problem by problem, so machine load hits all alike. A progress bar goes
+to stderr. A solve succeeds when it
 reports success and violates no constraint by more than 1e-6. Costs are compared with the
 reference's own formulas. With --json the last line is {"tasks": {TASK: {"ours": {"median_ms",
 "p99_ms", "success_rate"}, "slsqp": {...}, "drake": {...} or null, "speedup_vs_slsqp",
 "cost_gap_vs_slsqp"}}, "slsqp_gradients": ..., "details": {TASK: {"slsqp_analytic": {...},
 "speedup_vs_slsqp_analytic", "cost_gap_vs_slsqp_analytic", "max_cost_gap_vs_slsqp",
-"max_violation"}}}: the issue's keys per task, the rest beside them. A gap is our cost minus
-SLSQP's, averaged over problems both solved (negative: ours is lower).
+"speedup_vs_drake", "cost_gap_vs_drake", "max_violation"}}}: the issue's keys per task, the rest
+beside them. A gap is our cost minus the other solver's, averaged over problems both solved
+(negative: ours is lower).
 """
 
 from __future__ import annotations
@@ -20,10 +23,12 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
 from kpam_bt.errors import UserInputError
 from kpam_bt.kpam.problem import build_problem
@@ -71,7 +76,7 @@ def _drake_solver():
     return solve_drake
 
 
-def bench_task(name: str, count: int, seed: int) -> dict:
+def bench_task(name: str, count: int, seed: int, progress: tqdm) -> dict:
     task = load_task(name)
     frames = fixture_frames()  # the shipped cell's layout
     problem = build_problem(task.kpam, frames)
@@ -97,12 +102,14 @@ def bench_task(name: str, count: int, seed: int) -> dict:
             drake_result = solve_drake(task.kpam, keypoints, start_T, frames)
             drake.add(drake_result.solve_time_s, drake_result.success and drake_result.max_violation <= VIOLATION_TOL,
                       drake_result.cost)
-    gaps, analytic_gaps = _gaps(ours, slsqp), _gaps(ours, analytic)
+        progress.update()
+    gaps, analytic_gaps, drake_gaps = _gaps(ours, slsqp), _gaps(ours, analytic), _gaps(ours, drake)
     ours_summary, slsqp_summary, analytic_summary = ours.summary(), slsqp.summary(), analytic.summary()
+    drake_summary = drake.summary() if solve_drake is not None else None
     return {
         "ours": ours_summary,
         "slsqp": slsqp_summary,
-        "drake": drake.summary() if solve_drake is not None else None,
+        "drake": drake_summary,
         "speedup_vs_slsqp": slsqp_summary["median_ms"] / ours_summary["median_ms"],
         "cost_gap_vs_slsqp": float(gaps.mean()) if gaps.size else None,
         # beyond the issue's keys (reported under "details")
@@ -110,6 +117,8 @@ def bench_task(name: str, count: int, seed: int) -> dict:
         "speedup_vs_slsqp_analytic": analytic_summary["median_ms"] / ours_summary["median_ms"],
         "cost_gap_vs_slsqp_analytic": float(analytic_gaps.mean()) if analytic_gaps.size else None,
         "max_cost_gap_vs_slsqp": float(gaps.max()) if gaps.size else None,
+        "speedup_vs_drake": drake_summary["median_ms"] / ours_summary["median_ms"] if drake_summary else None,
+        "cost_gap_vs_drake": float(drake_gaps.mean()) if drake_gaps.size else None,
         "max_violation": worst_violation,
     }
 
@@ -126,20 +135,22 @@ def _table(results: dict[str, dict], count: int) -> str:
         "SLSQP-analytic: given our analytic gradients)",
         "",
         "| task | ours median / p99 [ms] | SLSQP median / p99 [ms] | SLSQP-analytic median / p99 [ms] "
-        "| Drake median / p99 [ms] | speedup vs SLSQP / SLSQP-analytic | success ours / SLSQP / SLSQP-analytic "
-        "| mean (max) cost gap vs SLSQP | our max violation |",
+        "| Drake median / p99 [ms] | speedup vs SLSQP / SLSQP-analytic / Drake "
+        "| success ours / SLSQP / SLSQP-analytic / Drake | mean (max) cost gap vs SLSQP | our max violation |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
         o, s, a, d = r["ours"], r["slsqp"], r["slsqp_analytic"], r["drake"]
         drake_text = f"{d['median_ms']:.3f} / {d['p99_ms']:.3f}" if d else "not installed"
+        drake_speedup = f" / {r['speedup_vs_drake']:.1f}x" if d else ""
+        drake_success = f" / {d['success_rate']:.1%}" if d else ""
         gap = ("n/a" if r["cost_gap_vs_slsqp"] is None
                else f"{r['cost_gap_vs_slsqp']:.1e} ({r['max_cost_gap_vs_slsqp']:.1e})")
         lines.append(
             f"| {name} | {o['median_ms']:.3f} / {o['p99_ms']:.3f} | {s['median_ms']:.2f} / {s['p99_ms']:.2f} "
             f"| {a['median_ms']:.2f} / {a['p99_ms']:.2f} | {drake_text} "
-            f"| {r['speedup_vs_slsqp']:.1f}x / {r['speedup_vs_slsqp_analytic']:.1f}x "
-            f"| {o['success_rate']:.1%} / {s['success_rate']:.1%} / {a['success_rate']:.1%} "
+            f"| {r['speedup_vs_slsqp']:.1f}x / {r['speedup_vs_slsqp_analytic']:.1f}x{drake_speedup} "
+            f"| {o['success_rate']:.1%} / {s['success_rate']:.1%} / {a['success_rate']:.1%}{drake_success} "
             f"| {gap} | {r['max_violation']:.1e} |"
         )
     return "\n".join(lines)
@@ -149,7 +160,10 @@ def main(args: argparse.Namespace) -> int:
     count = DEFAULT_COUNT if args.count is None else args.count
     if count < 1:
         raise UserInputError(f"--count: {count} must be at least 1")
-    results = {name: bench_task(name, count, args.seed) for name in shipped_tasks()}
+    names = shipped_tasks()
+    with tqdm(total=count * len(names), desc="bench solver", unit="problem", file=sys.stderr,
+              dynamic_ncols=True) as bar:
+        results = {name: bench_task(name, count, args.seed, bar) for name in names}
     print(_table(results, count))
     if args.json:
         contract = {name: {k: r[k] for k in _CONTRACT} for name, r in results.items()}

@@ -41,8 +41,9 @@ problems are tiny (6 unknowns, tens of rows), so a solve's time is the count of 
 (microseconds each), not arithmetic: the code keeps that count low (one product per
 evaluation, LAPACK called directly, Python floats for 3-vectors).
 
-Initial guess: the best of `initial_guesses`, refined by Newton steps on the cost (`_start`). A secondary preference is minimised afterwards, only along
-the directions the spec leaves free (`_prefer`).
+Initial guess: the best of `initial_guesses`, refined by Newton steps on the cost (`_start`). A
+secondary preference is minimised afterwards, only along the directions the spec leaves free
+(`_prefer`).
 """
 
 from __future__ import annotations
