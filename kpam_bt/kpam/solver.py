@@ -70,7 +70,6 @@ _CERTIFY_AFTER_STEP = 3e-5  # [m, rad]: after an accepted step this small, try `
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 _ROW = 11  # outputs per row of `_Model.M`: Jacobian (6), value, u / size (3), delta
 _BOX_ROWS = np.concatenate([np.eye(6), -np.eye(6)])  # zeta <= box, -zeta <= box
-_U_ROWS = np.arange(7, 10)  # the outputs u / size of each row of `_Model.M`
 
 
 def _curvature_map() -> np.ndarray:
@@ -158,12 +157,13 @@ class _Compiled:
         pivot = np.abs(held).sum(axis=0) if len(held) else np.ones(problem.select.shape[1])
         self.point_weights = np.stack([pivot / pivot.sum(), np.full(len(pivot), 1.0 / len(pivot))])  # centre, mean
         select_centered = problem.select - problem.delta[:, None] * self.point_weights[0]
-        self.center_rows, self.center_axes = _ROW * K + np.arange(3), np.arange(3)
         self.M_template = np.zeros((_ROW * K + 3, 4, 4))  # `_Model.M`'s constant entries
         constant_rows = self.M_template[: _ROW * K].reshape(K, _ROW, 4, 4)
         constant_rows[:, 6, :3, 3] = self.sN_delta
         constant_rows[:, :, 3, 3] = self.constant
         self.M_template[_ROW * K + np.arange(3), np.arange(3), 3] = 1.0  # c = R p_c + t
+        self.M_template = self.M_template.ravel()
+        self._compile_point_entries(K)
         value_rows = _ROW * np.arange(K) + 6
         self.cost_values = slice(6, _ROW * C, _ROW)
         self.eq_values, self.ineq_values = value_rows[self.eq], value_rows[self.ineq]
@@ -182,6 +182,24 @@ class _Compiled:
         # keypoint_map @ P: X (before unit rows are normalised), x - delta p_c, p_c, the keypoints' mean, then
         # the initial guess's rows (`_compile_guesses`), in one product.
         self.keypoint_map = np.concatenate([problem.select, select_centered, self.point_weights, guess_rows])
+
+    def _compile_point_entries(self, K: int) -> None:
+        """`_Model.M`'s entries that the keypoints set, each a constant times one coordinate of
+        [X; X_t; p_c] (the first 2 K + 1 rows of keypoint_map @ P, X_t = (x - delta p_c) / size), as
+        flat indices into M, into those rows, and the constants: M[k-th row's output o, a, j] is
+        sS[k, o - 3, a] X_t[k, j] (the Jacobian's rotation part), delta_(o - 7, a) X_t[k, j] (u / size)
+        and sN[k, a] X[k, j] (the value); the centre's output a is p_c[j] at [a, j]."""
+        k, o, a, j = np.meshgrid(np.arange(K), np.arange(3), np.arange(3), np.arange(3), indexing="ij")
+        output = _ROW * k
+        jacobian = ((output + 3 + o) * 16 + a * 4 + j, 3 * (K + k) + j, self.sS[k, o, a])
+        k, a, j = k[:, 0], a[:, 0], j[:, 0]
+        u = ((output[:, 0] + 7 + a) * 16 + a * 4 + j, 3 * (K + k) + j, np.ones(k.shape))
+        value = ((output[:, 0] + 6) * 16 + a * 4 + j, 3 * k + j, self.sN[k, a])
+        center = ((_ROW * K + a[0]) * 16 + a[0] * 4 + j[0], 6 * K + j[0], np.ones(a[0].shape))
+        index, source, constant = (np.concatenate([part[i].ravel() for part in (jacobian, u, value, center)])
+                                   for i in range(3))
+        used = constant != 0.0  # the template holds zeros there already
+        self.M_index, self.M_source, self.M_constant = index[used], source[used], constant[used]
 
     def _compile_guesses(self, problem: KpamProblem) -> np.ndarray:
         """The constants of `initial_guesses`, and its rows on the keypoints (`_Model.guess_points`):
@@ -251,12 +269,8 @@ class _Model:
         if b.has_units:
             Xt[b.unit_rows] = X[b.unit_rows]
         Xt *= inverse_size
-        M = b.M_template.copy()  # [output, a, j]: the coefficient of T[a, j]
-        rows = M[: _ROW * K].reshape(K, _ROW, 4, 4)
-        np.multiply(b.sS[:, :, :, None], Xt[:, None, None, :], out=rows[:, 3:6, :3, :3])
-        rows[:, _U_ROWS, _U_ROWS - 7, :3] = Xt[:, None, :]  # u / size = R (x - delta p_c) / size
-        np.multiply(b.sN[:, :, None], X[:, None, :], out=rows[:, 6, :3, :3])
-        M[b.center_rows, b.center_axes, :3] = pivot_O
+        M = b.M_template.copy()  # [output, a, j] flat: the coefficient of T[a, j]
+        M[b.M_index] = b.M_constant * points[: 2 * K + 1].ravel()[b.M_source]  # see `_compile_point_entries`
         self.M = M.reshape(b.n_out, 16)
 
     def evaluate(self, T: np.ndarray) -> _Iterate:
