@@ -13,6 +13,8 @@ BENCHMARKS = {
     "perception": "kpam_bt.perception.bench",
     "collision": "kpam_bt.eval.collision_bench",
     "trajectory": "kpam_bt.motion.trajectory_bench",
+    "planner": "kpam_bt.motion.planner_bench",
+    "path_check": "kpam_bt.motion.path_check_bench",
 }
 
 

@@ -108,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     solve.set_defaults(run=_handler("kpam_bt.kpam.solve_cmd:main"))
 
     bench = commands.add_parser("bench", help="benchmarks: medians and ratios measured side by side")
-    bench.add_argument("which", choices=["solver", "ik", "cell", "trial", "perception", "collision", "trajectory"])
+    bench.add_argument("which", choices=["solver", "ik", "cell", "trial", "perception", "collision", "trajectory", "planner", "path_check"])
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--count", type=int, help="problems per benchmark (default: the benchmark's own)")
     bench.add_argument("--seed", type=int, default=0)
