@@ -176,6 +176,7 @@ class _Compiled:
         self.is_cost_term = [i < len(problem.spec.costs) for i in range(len(problem.terms))]
         self.no_multipliers = (np.zeros(Q), np.zeros(problem.n_in))  # read only
         self.row_weights = np.zeros(K)  # scratch: `_sqp`'s weights of the rows' curvature
+        self.ones = np.ones(K)  # read only: sums by a product
         self.kkt = {}  # scratch: KKT matrices by size, their lower right block zero
         self.wheres = [term.where for term in problem.terms]
         guess_rows = self._compile_guesses(problem)
@@ -503,9 +504,9 @@ def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
         cost_form = cost_rows.dot(cost_rows.T)
         merits = _ROLL_PRODUCTS.dot(cost_form.ravel())
         if b.Q:
-            merits += np.abs(_ROLL_BASIS.T.dot(coefficients[:, b.eq_values])).sum(axis=1)
+            merits += np.abs(_ROLL_BASIS.T.dot(coefficients[:, b.eq_values])).dot(b.ones[: b.Q])
         if b.I:
-            merits += np.maximum(_ROLL_BASIS.T.dot(coefficients[:, b.ineq_values]), 0.0).sum(axis=1)
+            merits += np.maximum(_ROLL_BASIS.T.dot(coefficients[:, b.ineq_values]), 0.0).dot(b.ones[: b.I])
     merit_list = merits.tolist()
     at = min(merit_list)
     best = merit_list.index(at)
