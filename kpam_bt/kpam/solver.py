@@ -547,7 +547,9 @@ def _start(problem: KpamProblem, model: _Model, settings: SolverSettings) -> _It
     its first QPs on the cost. One Newton step costs an evaluation and a 6 x 6 solve: the
     Hessian is Gauss-Newton plus the residuals' curvature where positive definite (as in
     `_sqp`), the constraints are left out, and a step is kept only when it stays inside the
-    SQP's first trust region and lowers the SQP's first merit, cost + |g|_1 + |h|_+.
+    SQP's first trust region and lowers the SQP's first merit, cost + |g|_1 + |h|_+. A kept step
+    that leaves a constraint violated ends the refinement: that constraint binds, and further
+    steps on the cost alone would only take the start away from the constrained optimum.
     """
     e = model.evaluate(np.ascontiguousarray(_best_guess(problem, model)))
     b = model.b
@@ -570,6 +572,8 @@ def _start(problem: KpamProblem, model: _Model, settings: SolverSettings) -> _It
         if trial.cost + trial.violation >= e.cost + e.violation:
             break
         e = trial
+        if e.violation > settings.feasibility_tol:
+            break
     return e
 
 
