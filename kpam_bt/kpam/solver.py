@@ -519,9 +519,8 @@ def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
         if cost_form is None:
             merit = model.merit_rows(refined.dot(coefficients)[None], 1.0)[0]
         else:
-            beta = refined.tolist()
             constraint_values = refined.dot(coefficients[:, b.constraint_values]).tolist()
-            merit = (sum(q * beta[i] * beta[j] for (i, j), q in zip(_PAIRS, cost_form.ravel().tolist()))
+            merit = (float(refined.dot(cost_form).dot(refined))
                      + sum(map(abs, constraint_values[: b.Q])) + sum(v for v in constraint_values[b.Q:] if v > 0.0))
         if merit < at:
             basis = refined
