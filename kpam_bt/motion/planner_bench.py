@@ -10,11 +10,12 @@ lift-move-descend fails). Both planners check with the same `PathChecker`:
 - **OMPL** (2.0): `ompl.geometric.RRTConnect` (range 0.25) through `SimpleSetup`, states checked by
   the same checker, segments discretised by OMPL's motion validator at 0.01 rad (joint-space
   length, so no joint moves more than 0.01 rad between two checks either), then
-  `PathSimplifier.reduceVertices` (random shortcutting, as ours), a 5 s limit. (OMPL 2.0's
+  `PathSimplifier.reduceVertices` (random shortcutting, as ours), a 30 s (wall-clock) limit. (OMPL 2.0's
   bindings cannot take a Python MotionValidator: std::bad_cast.)
 
 Every returned path is checked again densely (0.01 rad) by the checker; a path that collides
-there counts as a failure. Reported: successes, median planning time (search and shortcut) [ms],
+there counts as a failure. Reported: successes, median planning time (search and shortcut; the
+process's CPU time, so that other processes on the cores do not count) [ms],
 median joint-space length of the path (sum of segment norms) [rad], and checker calls.
 """
 
@@ -34,7 +35,7 @@ from kpam_bt.motion.path_check import PathChecker
 from kpam_bt.motion.planner import PlannerConfig, rrt_connect, shortcut
 
 DEFAULT_COUNT = 10
-OMPL_TIME_LIMIT_S = 5.0
+OMPL_TIME_LIMIT_S = 30.0  # wall clock (OMPL's limit); generous, so that a loaded machine does not decide
 SEGMENT_STEP_RAD = 0.01
 
 Planner = Callable[[np.ndarray, np.ndarray, PathChecker, np.random.Generator], "np.ndarray | None"]
@@ -108,9 +109,9 @@ def measure(planner: Callable, problems: list, checker: PathChecker, seed: int) 
             calls[0] += 1
             return checker.check(path, 0.04).collision_free
 
-        start = time.perf_counter()
+        start = time.process_time()
         path = planner(q_start, q_goal, free, rng)
-        times_ms.append(1e3 * (time.perf_counter() - start))
+        times_ms.append(1e3 * (time.process_time() - start))
         checks.append(calls[0])
         if path is not None and np.allclose(path[0], q_start) and np.allclose(path[-1], q_goal):
             if checker.check(path, 0.04, max_step_rad=SEGMENT_STEP_RAD).collision_free:
@@ -131,7 +132,7 @@ def main(args: argparse.Namespace) -> int:
     with Cell.build(fixtures=FIXTURE_NAMES) as cell, PathChecker(SimRobot(cell)) as checker:
         problems = queries(checker, count, args.seed)
         rows = {name: measure(planner, problems, checker, args.seed) for name, planner in PLANNERS.items()}
-    print(f"| planner ({count} queries, the cell's fixtures) | solved | median time [ms] | median length [rad] | median checker calls |")
+    print(f"| planner ({count} queries, the cell's fixtures) | solved | median CPU time [ms] | median length [rad] | median checker calls |")
     print("|---|---|---|---|---|")
     for name, row in rows.items():
         print(f"| {name} | {row.successes}/{row.queries} | {row.median_time_ms:.0f} | {row.median_length_rad:.2f} | {row.median_checks:.0f} |")

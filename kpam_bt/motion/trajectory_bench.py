@@ -13,7 +13,8 @@ Two kinds of path, as the motion layer makes them (seeded, `--count` of each, `-
   segment, and ruckig with phase synchronisation (every joint on the straight line) under the
   same velocity and acceleration limits and the Panda datasheet's jerk limits.
 
-Per timing: the median duration, the median compute time per path [ms], and the worst ratio of
+Per timing: the median duration, the median compute time per path (the process's CPU time, so
+that other processes on the cores do not count) [ms], and the worst ratio of
 a joint's measured velocity and acceleration (sampled at 1 ms, acceleration by finite
 differences of the velocity) to its limit (at most 1 means the limits hold).
 """
@@ -126,9 +127,9 @@ def measure(paths: list[np.ndarray], timing: Callable, limits: JointSpeedLimits,
     v_lim, a_lim = np.array(scaled.velocity_rad_s), np.array(scaled.acceleration_rad_s2)
     durations, compute_ms, v_ratio, a_ratio = [], [], 0.0, 0.0
     for path in paths:
-        start = time.perf_counter()
+        start = time.process_time()
         sample, duration = timing(path, limits, speed_fraction)
-        compute_ms.append(1e3 * (time.perf_counter() - start))
+        compute_ms.append(1e3 * (time.process_time() - start))
         durations.append(duration)
         qd = np.array([sample(t)[1] for t in np.arange(0.0, duration + SAMPLE_DT_S, SAMPLE_DT_S)])
         v_ratio = max(v_ratio, float(np.max(np.abs(qd) / v_lim)))
@@ -144,7 +145,7 @@ def main(args: argparse.Namespace) -> int:
     cases = [("lines", f, random_lines(count, args.seed)) for f in LINE_SPEED_FRACTIONS]
     cases.append(("moves", MOVE_SPEED_FRACTION, random_moves(count, args.seed)))
     report = []
-    print("| paths | speed fraction | timing | median duration [s] | median compute [ms] | max v / limit | max a / limit |")
+    print("| paths | speed fraction | timing | median duration [s] | median CPU [ms] | max v / limit | max a / limit |")
     print("|---|---|---|---|---|---|---|")
     for kind, fraction, paths in cases:
         for name, timing in TIMINGS[kind].items():
