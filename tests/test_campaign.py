@@ -300,27 +300,35 @@ def test_ctrl_c_in_a_worker_stops_the_campaign_the_same_way(tmp_path, monkeypatc
     assert [r["seed"] for r in results(tmp_path)] == [0, 1]
 
 
-def test_ctrl_c_from_the_terminal_exits_130_with_one_line_and_no_traceback(tmp_path):
-    # The terminal sends SIGINT to the whole process group: the command and its worker processes.
+def ctrl_c_from_the_terminal(folder: Path, *extra: str, preamble: str = "", start_limit_s: float = 60.0) -> str:
+    """Run `kpam-bt eval` (slow_trial, 2 workers, `extra` options; `preamble` Python first) in a process of its own,
+    send its process group SIGINT after 2 trials, as a terminal's Ctrl-C does, and check the clean stop: exit 130,
+    one line on stderr (returned), the summary agreeing with the logs."""
     script = (
-        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_campaign; "
+        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_campaign; {preamble}"
         "from kpam_bt.eval import campaign; campaign._run = test_campaign.slow_trial; "
-        f"from kpam_bt.cli import main; sys.exit(main({campaign_args(tmp_path, 6, '--workers', '2')!r}))"
+        f"from kpam_bt.cli import main; sys.exit(main({campaign_args(folder, 6, '--workers', '2', *extra)!r}))"
     )
     command = subprocess.Popen(
         [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
     )
-    log = tmp_path / LOGS[0]
-    deadline = time.monotonic() + 60.0
+    log = folder / LOGS[0]
+    deadline = time.monotonic() + start_limit_s
     while not (log.is_file() and log.read_text().count("\n") >= 2) and time.monotonic() < deadline:
         time.sleep(0.1)
     os.killpg(command.pid, signal.SIGINT)
     out, err = command.communicate(timeout=60.0)
     assert command.returncode == 130, err
     assert err.count("\n") == 1 and "Traceback" not in err and "--resume" in err, err
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summary = json.loads((folder / "summary.json").read_text())
     finished = sum(run["trials"] for run in summary["perception"]["oracle"]["trees"].values())
-    assert finished == sum(len(results(tmp_path, log)) for log in LOGS) >= 2
+    assert finished == sum(len(results(folder, log)) for log in LOGS) >= 2
+    return err
+
+
+def test_ctrl_c_from_the_terminal_exits_130_with_one_line_and_no_traceback(tmp_path):
+    # The terminal sends SIGINT to the whole process group: the command and its worker processes.
+    ctrl_c_from_the_terminal(tmp_path)
 
 
 @pytest.mark.parametrize(("record", "recorded"), [("failures", [2, 5]), ("all", [0, 1, 2, 3, 4, 5]), ("none", [])])

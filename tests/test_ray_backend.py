@@ -8,7 +8,6 @@ tests/test_campaign.py reach its workers by value (this folder is not importable
 
 from __future__ import annotations
 
-import json
 import os
 import socket
 import sys
@@ -21,7 +20,7 @@ from kpam_bt.cli import main
 from kpam_bt.errors import UserInputError
 from kpam_bt.eval import campaign
 from kpam_bt.eval.campaign import CampaignInterrupted, run_campaign
-from test_campaign import LOGS, TASK, TREES, campaign_args, files, results, scripted_trial
+from test_campaign import LOGS, TASK, TREES, campaign_args, ctrl_c_from_the_terminal, files, results, scripted_trial
 
 ray = pytest.importorskip("ray")
 
@@ -85,6 +84,14 @@ def test_a_campaign_stopped_under_ray_is_resumed_by_the_local_pool_as_if_never_s
     monkeypatch.setattr(campaign, "_run", scripted_trial)
     run_campaign(TASK, trials=5, trees=TREES, perception=["oracle"], out_dir=stopped, resume=True)
     assert files(stopped) == files(whole)  # logs, summary, config, recordings, objects: byte for byte
+
+
+@pytest.mark.slow
+def test_ctrl_c_from_the_terminal_stops_a_ray_campaign_with_the_resume_line(tmp_path):
+    # The terminal sends SIGINT to the whole process group: the command and the Ray instance it started.
+    preamble = "import ray; ray.cloudpickle.register_pickle_by_value(test_campaign); "
+    err = ctrl_c_from_the_terminal(tmp_path, "--backend", "ray", preamble=preamble, start_limit_s=120.0)
+    assert err.rstrip().endswith("--backend ray --resume")
 
 
 @pytest.mark.slow

@@ -652,16 +652,17 @@ class TrialOutcome:
     traceback: str = ""
 
 
-def _start_ignoring_ctrl_c(process: Any) -> None:
-    """Start `process` with SIGINT ignored from its first instruction (it inherits that), so Ctrl-C during its
-    imports prints no traceback."""
+@contextmanager
+def ctrl_c_ignored() -> Iterator[None]:
+    """SIGINT ignored within the block: a process started in it inherits that from its first instruction, so Ctrl-C
+    (the campaign's to handle) prints no traceback from its imports. Outside the main thread no Ctrl-C arrives."""
     try:
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     except ValueError:  # not the main thread
-        process.start()
+        yield
         return
     try:
-        process.start()
+        yield
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
 
@@ -712,7 +713,8 @@ class TrialPool:
         self.spawned += 1
         dump = self.scratch / f"worker_{self.spawned}.txt"
         process = self.context.Process(target=_worker, args=(child_end, self.run, self.timeout_s, str(dump)))
-        _start_ignoring_ctrl_c(process)
+        with ctrl_c_ignored():
+            process.start()
         child_end.close()
         worker = _Worker(process, parent_end, dump)
         self.workers.append(worker)

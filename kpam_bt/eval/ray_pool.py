@@ -38,7 +38,6 @@ from __future__ import annotations
 import importlib.util
 import logging
 import os
-import signal
 import socket
 import sys
 import threading
@@ -54,6 +53,7 @@ from kpam_bt.eval.campaign import (
     TrialOutcome,
     TrialSpec,
     WorkerClock,
+    ctrl_c_ignored,
     trial_answer,
 )
 
@@ -142,19 +142,13 @@ class RayTrialPool:
         processes it starts (a terminal's Ctrl-C is the campaign's to handle)."""
         local = {"num_cpus": self.size} if self.address is None else {}
         try:
-            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        except ValueError:  # not the main thread
-            previous = None
-        try:
-            ray.init(
-                address=self.address, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR,
-                runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1"}}, **local,
-            )
+            with ctrl_c_ignored():
+                ray.init(
+                    address=self.address, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR,
+                    runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1"}}, **local,
+                )
         except ConnectionError as error:
             raise UserInputError(f"--address {self.address}: could not join the Ray cluster there ({error})") from None
-        finally:
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)
         self.started_ray = True
 
     def __exit__(self, *exc: object) -> None:
