@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--start-pose", choices=START_POSES, help=START_POSE_HELP)
     evaluate.add_argument("--resume", action="store_true", help="continue the campaign in --out, skipping its finished trials (the options must match its config.json)")
     evaluate.add_argument("--trial-timeout-s", type=float, default=300.0, help="wall-clock limit of one trial: past it, its worker is killed and the trial recorded as TRIAL_TIMEOUT (default 300)")
-    evaluate.add_argument("--fault", help=FAULT_HELP + " in every trial (recorded in config.json; not with --protocol)")
+    evaluate.add_argument("--fault", help=FAULT_HELP + "; once in every trial, recorded in config.json (not with --protocol)")
     evaluate.add_argument("--record", choices=("failures", "all", "none"), default="failures", help="rerun recordings (.rrd) in the run's recordings/: of failed trials (run again with a recording; the default), of all, or none")
     evaluate.add_argument("--backend", choices=("local", "ray"), default="local", help="where the workers run: local, this machine's processes (the default); ray, Ray actors on a local Ray instance or, with --address, a Ray cluster (pip install -e '.[ray]')")
     evaluate.add_argument("--address", help="with --backend ray: the Ray cluster's head, HOST:PORT (`ray start --head` prints it) or ray://HOST:PORT; --out must be a folder every node sees")
