@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--fault", help=FAULT_HELP + "; once in every trial, recorded in config.json (not with --protocol)")
     evaluate.add_argument("--record", choices=("failures", "all", "none"), default="failures", help="rerun recordings (.rrd) in the run's recordings/: of failed trials (run again with a recording; the default), of all, or none")
     evaluate.add_argument("--backend", choices=("local", "ray"), default="local", help="where the workers run: local, this machine's processes (the default); ray, Ray actors on a local Ray instance or, with --address, a Ray cluster (pip install -e '.[ray]')")
-    evaluate.add_argument("--address", help="with --backend ray: the Ray cluster's head, HOST:PORT (`ray start --head` prints it) or ray://HOST:PORT; --out must be a folder every node sees")
+    evaluate.add_argument("--address", help="with --backend ray: the Ray cluster's head, HOST:PORT (`ray start --head` prints it; run eval on a node of the cluster); --out must be a folder every node sees")
     evaluate.set_defaults(run=_handler("kpam_bt.eval.campaign_cmd:main"))
 
     report = commands.add_parser("report", help="one HTML page with plots from a campaign folder (kpam-bt eval --out)")

@@ -31,7 +31,7 @@ DETERMINISTIC_FIELDS = ("seed", "tree", "object", "start_pose", "success", "fail
 
 @pytest.fixture(scope="module")
 def ray_instance():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
     for module in (test_campaign, sys.modules[__name__]):
         ray.cloudpickle.register_pickle_by_value(module)
     yield

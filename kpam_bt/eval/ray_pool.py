@@ -8,8 +8,10 @@ It has `campaign.TrialPool`'s interface and keeps its promises; the campaign str
 into its files through the same code whichever pool ran them. Each worker is a Ray actor holding
 one CPU: one process, one cell, one trial at a time, like a spawned worker. Without `address` the
 pool starts a local Ray instance of `size` CPUs (no dashboard) and shuts it down at the end; with
-it, the pool joins that cluster (its head's ``HOST:PORT``, or a Ray Client ``ray://HOST:PORT``),
-runs at most one worker per CPU the cluster has, and leaves it running. An instance already
+it, the pool joins that cluster (its head's ``HOST:PORT``; the driver runs on one of its nodes),
+runs at most one worker per CPU the cluster has, and leaves it running. A cluster started with
+token authentication (``ray start`` in Ray 2.60 turns it on) is joined with ``RAY_AUTH_MODE=token``
+and its token (``~/.ray/auth_token`` or ``RAY_AUTH_TOKEN``) in the driver's environment. An instance already
 started in this process (``ray.init``) is used as it is.
 
 - **Time limit.** A trial has `timeout_s` from the moment its worker is ready (a fresh actor
@@ -59,12 +61,11 @@ from kpam_bt.eval.campaign import (
 
 RAY_REQUIREMENT = "ray==2.60.0"  # pyproject.toml's ray extra
 ADDRESS_PROBE_S = 3.0  # how long a cluster's head may take to accept a connection when the campaign is planned
-CLIENT_SCHEME = "ray://"
 
 
 def check_ray(address: str | None) -> None:
-    """A UserInputError when Ray is not installed, or when `address` is not ``HOST:PORT`` (or ``ray://HOST:PORT``) of
-    a machine that accepts a connection there within ADDRESS_PROBE_S."""
+    """A UserInputError when Ray is not installed, or when `address` is not ``HOST:PORT`` of a machine that accepts a
+    connection there within ADDRESS_PROBE_S."""
     if importlib.util.find_spec("ray") is None:
         raise UserInputError(
             f"--backend ray: Ray is not installed; install it with: pip install '{RAY_REQUIREMENT}' "
@@ -72,11 +73,9 @@ def check_ray(address: str | None) -> None:
         )
     if address is None:
         return
-    host, _, port = address.removeprefix(CLIENT_SCHEME).rpartition(":")
+    host, _, port = address.rpartition(":")
     if not (host and port.isdigit() and 0 < int(port) < 2**16):
-        raise UserInputError(
-            f"--address {address}: not HOST:PORT (the Ray head's address, e.g. 10.0.0.5:6379, or ray://HOST:10001)"
-        )
+        raise UserInputError(f"--address {address}: not HOST:PORT (the Ray head's address, e.g. 10.0.0.5:6379)")
     try:
         socket.create_connection((host, int(port)), timeout=ADDRESS_PROBE_S).close()
     except OSError as error:
@@ -140,15 +139,19 @@ class RayTrialPool:
     def _start_ray(self, ray: Any) -> None:
         """Join the cluster at `address`, or start a local instance of `size` CPUs, with SIGINT ignored by the
         processes it starts (a terminal's Ctrl-C is the campaign's to handle)."""
-        local = {"num_cpus": self.size} if self.address is None else {}
+        # "local": a new instance even where `ray start` left one this machine's drivers would join
+        where = {"address": "local", "num_cpus": self.size} if self.address is None else {"address": self.address}
         try:
             with ctrl_c_ignored():
                 ray.init(
-                    address=self.address, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR,
-                    runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1"}}, **local,
+                    include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR,
+                    runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1"}}, **where,
                 )
         except ConnectionError as error:
-            raise UserInputError(f"--address {self.address}: could not join the Ray cluster there ({error})") from None
+            raise UserInputError(
+                f"--address {self.address}: could not join the Ray cluster there ({error}); a cluster with token "
+                f"authentication is joined with RAY_AUTH_MODE=token and its token (ray get-auth-token)"
+            ) from None
         self.started_ray = True
 
     def __exit__(self, *exc: object) -> None:
