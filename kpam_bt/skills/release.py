@@ -27,8 +27,10 @@ class Release(MotionSkill):
     the object along and finding no path home tens of seconds later. (A full opening may stop early
     where the inner finger meets the mug's far wall: that is released.) Once released, the planning
     scene's object is the held proxy where the hand let go of it (kpam_bt.manipulation.scene.set_down),
-    so the retreat and the way home plan around it (after a failed grasp, which left nothing in the
-hand, the object stays where the round saw it).
+    so the retreat and the way home plan around it. Only a hand that held something when it began to
+    open (the grasp check) let go of it here: after a failed grasp, or a grasp lost on the way (the
+    object fell elsewhere), the planning scene's object stays where the round saw it, until the next
+    look sees it again.
     """
 
     @dataclass(frozen=True)
@@ -58,6 +60,7 @@ hand, the object stays where the round saw it).
         else:
             self.width_m = clear_m
         self.required_m = min(self.width_m, clear_m) - self.config.blocked_margin_m
+        self.holding = self.toolbox.gripper.grasp_check().held
         return release(self.toolbox, self.width_m)
 
     def done(self) -> Status:
@@ -73,8 +76,10 @@ hand, the object stays where the round saw it).
             )
             return self.fail(ErrorCode.COLLISION, message)
         try:
-            set_down(self.toolbox, self.get_input(keys.GRASP).held, tool_pose_now(self.toolbox))
+            held = self.get_input(keys.GRASP).held
         except NoDataAvailable:
-            pass  # letting go after a failed grasp: the object stays where the round saw it
-        self.feedback_message = f"open at {1000 * opened_m:.1f} mm"
+            held = None  # letting go after a failed grasp: the object stays where the round saw it
+        if held is not None and self.holding:
+            set_down(self.toolbox, held, tool_pose_now(self.toolbox))
+        self.feedback_message = f"open at {1000 * opened_m:.1f} mm" + ("" if self.holding else " (the hand held nothing)")
         return Status.SUCCESS
