@@ -86,6 +86,23 @@ def test_a_campaign_stopped_under_ray_is_resumed_by_the_local_pool_as_if_never_s
     assert files(stopped) == files(whole)  # logs, summary, config, recordings, objects: byte for byte
 
 
+def test_a_protocol_run_on_ray_writes_the_files_the_local_pool_writes(tmp_path, ray_instance, monkeypatch, capsys):
+    import test_protocol
+    from kpam_bt.eval import protocol
+
+    ray.cloudpickle.register_pickle_by_value(test_protocol)
+    monkeypatch.setitem(protocol.PROTOCOLS, "paper", test_protocol.SMALL)
+    monkeypatch.setattr(campaign, "_run", test_protocol.scripted_trial)
+    for backend in ("local", "ray"):
+        args = ["eval", "--protocol", "paper", "--perception", "oracle", "--record", "none", "--workers", "2"]
+        assert main([*args, "--out", str(tmp_path / backend), "--backend", backend]) == 0
+    written = {  # each file's lines (a log's in the order its trials ended, which two workers do not fix)
+        backend: {name: sorted(text.splitlines()) for name, text in files(tmp_path / backend).items() if name != "report.html"}
+        for backend in ("local", "ray")
+    }
+    assert written["ray"] == written["local"] and "mug_on_shelf/oracle/mug_on_shelf@lying/trials.jsonl" in written["ray"]
+
+
 @pytest.mark.slow
 def test_ctrl_c_from_the_terminal_stops_a_ray_campaign_with_the_resume_line(tmp_path):
     # The terminal sends SIGINT to the whole process group: the command and the Ray instance it started.
