@@ -117,6 +117,11 @@ class Fingers:
     def width_m(self) -> float:
         return self.width
 
+    def grasp_check(self):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(held=True)  # it holds what it is about to release
+
 
 @pytest.mark.parametrize(
     ("category", "held_m", "opened_m", "ok"),
