@@ -58,9 +58,12 @@ def test_a_crash_a_dead_worker_and_a_hang_are_recorded_and_the_campaign_goes_on(
     by_seed = {r["seed"]: r for r in results(tmp_path)}
     assert sorted(by_seed) == [0, 1, 2, 3, 4] and by_seed[0]["success"] and by_seed[4]["success"]
     crash, died, hung = by_seed[1], by_seed[2], by_seed[3]
-    assert crash["failure_reason"] == {"code": "CRASH", "message": "RuntimeError: a bug that seed 1 finds", "skill": "runner"}
+    assert crash["failure_reason"] == {
+        "code": "CRASH", "message": "RuntimeError: a bug that seed 1 finds", "skill": "runner"
+    }
     assert "in mixed_trial" in crash["traceback"]
-    assert died["failure_reason"]["code"] == "CRASH" and "the worker process running the trial died (Ray:" in died["failure_reason"]["message"]
+    assert died["failure_reason"]["code"] == "CRASH"
+    assert died["failure_reason"]["message"].startswith("the worker process running the trial died (Ray: ")
     assert hung["failure_reason"]["code"] == "TRIAL_TIMEOUT" and "2 s" in hung["failure_reason"]["message"]
     assert "in mixed_trial" in hung["traceback"] and 2.0 <= hung["timings"]["total_s"] < 10.0  # the stack it was stuck in
     assert summary["perception"]["oracle"]["trees"][TASK]["failures"] == {"CRASH": 2, "TRIAL_TIMEOUT": 1}
@@ -97,7 +100,9 @@ def test_a_protocol_run_on_ray_writes_the_files_the_local_pool_writes(tmp_path, 
         args = ["eval", "--protocol", "paper", "--perception", "oracle", "--record", "none", "--workers", "2"]
         assert main([*args, "--out", str(tmp_path / backend), "--backend", backend]) == 0
     written = {  # each file's lines (a log's in the order its trials ended, which two workers do not fix)
-        backend: {name: sorted(text.splitlines()) for name, text in files(tmp_path / backend).items() if name != "report.html"}
+        backend: {
+            name: sorted(text.splitlines()) for name, text in files(tmp_path / backend).items() if name != "report.html"
+        }
         for backend in ("local", "ray")
     }
     assert written["ray"] == written["local"] and "mug_on_shelf/oracle/mug_on_shelf@lying/trials.jsonl" in written["ray"]

@@ -10,9 +10,9 @@ one CPU: one process, one cell, one trial at a time, like a spawned worker. With
 pool starts a local Ray instance of `size` CPUs (no dashboard) and shuts it down at the end; with
 it, the pool joins that cluster (its head's ``HOST:PORT``; the driver runs on one of its nodes),
 runs at most one worker per CPU the cluster has, and leaves it running. A cluster started with
-token authentication (``ray start`` in Ray 2.60 turns it on) is joined with ``RAY_AUTH_MODE=token``
-and its token (``~/.ray/auth_token`` or ``RAY_AUTH_TOKEN``) in the driver's environment. An instance already
-started in this process (``ray.init``) is used as it is.
+token authentication (``ray start`` in Ray 2.60 turns it on) is joined with
+``RAY_AUTH_MODE=token`` and its token (``~/.ray/auth_token`` or ``RAY_AUTH_TOKEN``) in the
+driver's environment. An instance already started in this process (``ray.init``) is used as it is.
 
 - **Time limit.** A trial has `timeout_s` from the moment its worker is ready (a fresh actor
   first starts its process). Past the limit and KILL_GRACE_S the pool asks the actor, from its
