@@ -103,7 +103,8 @@ def bench_task(name: str, count: int, seed: int, progress: tqdm) -> dict:
             drake.add(drake_result.solve_time_s, drake_result.success and drake_result.max_violation <= VIOLATION_TOL,
                       drake_result.cost)
         progress.update()
-    gaps, analytic_gaps, drake_gaps = _gaps(ours, slsqp), _gaps(ours, analytic), _gaps(ours, drake)
+    gaps, analytic_gaps = _gaps(ours, slsqp), _gaps(ours, analytic)
+    drake_gaps = _gaps(ours, drake) if solve_drake is not None else np.zeros(0)
     ours_summary, slsqp_summary, analytic_summary = ours.summary(), slsqp.summary(), analytic.summary()
     drake_summary = drake.summary() if solve_drake is not None else None
     return {
