@@ -171,6 +171,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         for problem in error.problems:
             print(f"kpam-bt {args.command}: error: {problem}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`kpam-bt ... | head`): what it read was all it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's flush finds no pipe
+        return 0
 
 
 if __name__ == "__main__":

@@ -127,3 +127,17 @@ def test_a_protocol_run_is_one_folder_per_task_resumed_and_reported(tmp_path, mo
     assert capsys.readouterr().err.count("\n") == 1
     assert main([*args, "--resume"]) == 0  # nothing left to run; the same files
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_a_reader_that_stops_early_gets_no_traceback(tmp_path):
+    """`kpam-bt eval --protocol paper --dry-run | head -0`: the reader is gone before the plan is written; exit 0, and
+    nothing on stderr."""
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "kpam_bt.cli", "eval", "--protocol", "paper", "--dry-run", "--out", str(tmp_path / "p")]
+    writer = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    writer.stdout.close()  # long before the interpreter has started and written a line
+    err = writer.stderr.read().decode()
+    assert writer.wait(timeout=60) == 0, err
+    assert err == ""

@@ -27,8 +27,7 @@ from kpam_bt.robot_interface import RobotInterface
 class ToolboxConfig:
     """Speeds, tolerances and planner settings of the primitives (SI units)."""
 
-    speed_fraction: float = 0.6  # of the Panda's joint velocity limits, free-space moves
-    line_speed_fraction: float = 0.25  # straight lines near contact: approach, place, lift
+    line_speed_fraction: float = 0.25  # of the Panda's joint limits: straight lines near contact (approach, place, lift)
     retreat_speed_fraction: float = 0.5  # backing off a released object: faster than it can swing or settle onto a finger
     ik: IkConfig = IkConfig()
     planner: PlannerConfig = PlannerConfig()
