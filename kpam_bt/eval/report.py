@@ -163,7 +163,7 @@ def _object_tags(summary: Mapping[str, Any], folder: Path) -> dict[str, tuple[st
     return tags
 
 
-def _read_log(log: Path, warnings: list[str]) -> list[dict[str, Any]]:
+def read_log(log: Path, warnings: list[str]) -> list[dict[str, Any]]:
     """The results in a trials.jsonl, in seed order; unreadable lines are named in `warnings` and left out."""
     if not log.is_file():
         warnings.append(f"{log}: missing (no trial of this run has finished)")
@@ -211,7 +211,7 @@ def _campaign_runs(summary_path: Path, warnings: list[str]) -> tuple[Campaign, l
                 found = RECORDING_NAME.fullmatch(Path(listed).name)
                 if found:
                     recordings[int(found.group(1))] = folder / listed
-            results = _read_log(folder / stage / f"{tree}{suffix}" / "trials.jsonl", warnings)
+            results = read_log(folder / stage / f"{tree}{suffix}" / "trials.jsonl", warnings)
             runs.append(Run(
                 task, start_pose, stage, tree, reads_ground_truth, folder, tuple(results), recordings, tags,
                 fault=str(fault) if fault else None,

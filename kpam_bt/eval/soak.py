@@ -32,7 +32,7 @@ from typing import Any
 from kpam_bt.errors import UserInputError
 from kpam_bt.eval.campaign import CRASH, TRIAL_TIMEOUT, write_json_atomically
 from kpam_bt.eval.protocol import PROTOCOL_FILE
-from kpam_bt.eval.report import _read_log
+from kpam_bt.eval.report import read_log
 
 MEMORY_GROWTH_LIMIT = 0.10
 """The issue's bound on a worker's memory growth over a soak."""
@@ -71,7 +71,7 @@ def protocol_results(folder: str | Path) -> tuple[dict[TrialKey, dict[str, Any]]
             for tree in part["trees"]:
                 planned += len(part["trials"])
                 log = campaign / stage / f"{tree}{suffix}" / "trials.jsonl"
-                for result in _read_log(log, warnings):
+                for result in read_log(log, warnings):
                     results[TrialKey(part["folder"], stage, f"{tree}{suffix}", int(result["seed"]))] = result
     return results, planned, timeout_s, warnings
 
