@@ -178,13 +178,14 @@ class _LiveClientSpy:
 
 def test_the_checker_neither_reads_nor_disturbs_the_live_cell(cell, monkeypatch):
     """Moving the cell's object into the path changes nothing: the checker only knows what it was told,
-    and no pybullet call of the checker (nor of the fixtures and robot model it builds) reaches the cell."""
+    and it makes no pybullet call at all (nor do the fixture and robot modules on its behalf)."""
     robot = SimRobot(cell)
     cell.bodies["object"] = live_box(cell, make_X(p=[0.45, 0.6, 0.05]), (0.03, 0.03, 0.05), mass_kg=0.3)
     q_live = cell.robot.q()
     bodies_live = p.getNumBodies(physicsClientId=cell.client)
     spy = _LiveClientSpy(cell.client)
-    for module in (path_check, fixtures, world_robot):
+    assert not hasattr(path_check, "p")
+    for module in (fixtures, world_robot):
         monkeypatch.setattr(module, "p", spy)
     path = [Q_LOW, Q_LOW_SWUNG]
     with PathChecker(robot) as checker:
@@ -230,9 +231,10 @@ def test_a_held_object_must_clear_the_obstacles_itself(cell, checker):
     assert {(c.link, c.body) for c in held.collisions} == {(ATTACHED, "pillar")}
     assert not checker.check([Q_HIGH], attached=None).collision_free  # not held, the bar is an obstacle
     assert checker.check([Q_HIGH], attached=bar).collision_free
-    # Bounds of a convex hull in pybullet are 2 mm wider than its vertices.
-    assert checker.lowest_held_point_m(Q_HIGH, attached=bar) == pytest.approx(X_WB[2, 3] - 0.3 - 0.002, abs=5e-4)
-    assert checker.highest_obstacle_point_m(attached=bar) == pytest.approx(0.5 + 0.002, abs=5e-4)  # the pillar's top
+    # Bounds of a convex hull are its vertices' widened by the 1 mm collision margin.
+    margin = path_check.MARGIN_M
+    assert checker.lowest_held_point_m(Q_HIGH, attached=bar) == pytest.approx(X_WB[2, 3] - 0.3 - margin, abs=5e-4)
+    assert checker.highest_obstacle_point_m(attached=bar) == pytest.approx(0.5 + margin, abs=5e-4)  # the pillar's top
     assert checker.highest_obstacle_point_m() > X_WB[2, 3]
 
 

@@ -1,18 +1,17 @@
-"""`kpam-bt bench path_check`: today's checker (its own pybullet client) against coal through Pinocchio's
-GeometryModel, on the same configurations.
+"""`kpam-bt bench path_check`: the path checker (coal through Pinocchio's GeometryModel) against pybullet's
+own distance query on the same scene and configurations.
 
 The scene is the cell's known scene with every fixture (floor, table, rack, shelf, shoe rack).
 The question asked of both, per configuration: is any link of the arm or the hand (panda_link0,
 which stands on the table, excluded) closer than the checker's margin (5 mm) to an obstacle?
 (Self-collision and held objects are left out of both.)
 
-- **pybullet**: `PathChecker.check(q[None])` with `check_self_collision=False`: getClosestPoints
-  against each obstacle body on the checker's client.
-- **coal**: the Panda URDF's collision meshes loaded by `pin.buildGeomFromUrdf`, each replaced by
-  its convex hull (what pybullet collides for a URDF mesh), the fixtures' boxes and cylinders
-  from `kpam_bt.world.fixtures` (the same parts the checker's bodies are made of), one collision
-  pair per (link, obstacle) with the margin as security margin, `pin.computeCollisions` stopping at
-  the first pair in collision.
+- **coal**: `PathChecker.check(q[None])` with `check_self_collision=False`: the Panda's collision
+  meshes as convex hulls and the fixtures' boxes and cylinders, each as pybullet collides it (its
+  1 mm margin), one `pin.computeCollisions` pass stopping at the first pair within the margin.
+- **pybullet**: the reference, what the checker was before: its own DIRECT client with the Panda
+  URDF and the fixtures' bodies from `kpam_bt.world.fixtures` (the cell's own), getClosestPoints
+  against each obstacle body.
 
 Configurations: `--count` (default 2000), ten evenly spaced along each of `--count` / 10 straight
 joint segments between configurations drawn within the limits (so that many lie near an obstacle's
@@ -29,11 +28,13 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import pybullet as p
 
 from kpam_bt.errors import UserInputError
-from kpam_bt.motion.kinematics import panda_model, panda_urdf_path
+from kpam_bt.motion.kinematics import panda_model
 from kpam_bt.motion.path_check import PathCheckConfig, PathChecker
-from kpam_bt.world.fixtures import FIXTURE_PARTS, Part, _box, table_parts
+from kpam_bt.world.fixtures import create_fixture, create_floor, create_table
+from kpam_bt.world.robot import ARM_JOINTS, Robot
 
 DEFAULT_COUNT = 2000
 FINGER_WIDTH_M = 0.04
@@ -47,44 +48,28 @@ class CheckRow:
     median_free_us: float
 
 
-class CoalScene:
-    """The Panda's collision meshes (convex hulls) and the known scene's parts in one Pinocchio GeometryModel."""
+class PybulletScene:
+    """The Panda and the known scene's bodies on a pybullet DIRECT client of their own."""
 
     def __init__(self, layout, fixtures: tuple[str, ...], margin_m: float):
-        import coal
-        import pinocchio as pin
+        self.client = p.connect(p.DIRECT)
+        self.robot = Robot.load(self.client)
+        self.obstacles = [create_floor(self.client, layout), create_table(self.client, layout)]
+        self.obstacles += [create_fixture(self.client, name, layout) for name in fixtures]
+        self.margin_m = margin_m
 
-        self.pin = pin
-        panda = panda_model()
-        self.model = panda.model
-        urdf = panda_urdf_path()
-        self.geometry = pin.buildGeomFromUrdf(self.model, str(urdf), pin.GeometryType.COLLISION, package_dirs=[str(urdf.parent)])
-        for link in self.geometry.geometryObjects:
-            link.geometry.buildConvexHull(True, "Qt")
-            link.geometry = link.geometry.convex
-        robot = [i for i, g in enumerate(self.geometry.geometryObjects) if not g.name.startswith("panda_link0")]
-        floor = _box(np.array([0.0, 0.0, -layout.table.height_m - 0.05]), (6.0, 6.0, 0.1))
-        parts = [floor, *table_parts(layout), *(part for name in fixtures for part in FIXTURE_PARTS[name](layout))]
-        obstacles = [self.geometry.addGeometryObject(self._obstacle(f"obstacle_{k}", part, coal)) for k, part in enumerate(parts)]
-        for i in robot:
-            for j in obstacles:
-                self.geometry.addCollisionPair(pin.CollisionPair(i, j))
-        self.data = self.model.createData()
-        self.geometry_data = pin.GeometryData(self.geometry)
-        for request in self.geometry_data.collisionRequests:
-            request.security_margin = margin_m
-        self._q = pin.neutral(self.model)
-        self._arm = np.array([self.model.idx_qs[j] for j in panda.arm_joint_ids])
-        self._fingers = np.array([self.model.idx_qs[j] for j in panda.finger_joint_ids])
-
-    def _obstacle(self, name: str, part: Part, coal):
-        shape = coal.Box(*(2.0 * np.asarray(part.half_extents_m))) if part.half_extents_m else coal.Cylinder(part.cylinder_radius_m, part.cylinder_length_m)
-        return self.pin.GeometryObject(name, 0, self.pin.SE3(part.X_WP), shape)
+    def close(self) -> None:
+        p.disconnect(physicsClientId=self.client)
 
     def free(self, q_arm: np.ndarray, finger_width_m: float) -> bool:
-        self._q[self._arm] = q_arm
-        self._q[self._fingers] = 0.5 * finger_width_m
-        return not self.pin.computeCollisions(self.model, self.data, self.geometry, self.geometry_data, self._q, True)
+        for joint, angle in zip(ARM_JOINTS, q_arm):
+            p.resetJointState(self.robot.body, joint, float(angle), 0.0, physicsClientId=self.client)
+        self.robot.set_gripper_width(finger_width_m)
+        return not any(
+            c[3] >= 0  # the base on the table is not checked
+            for body in self.obstacles
+            for c in p.getClosestPoints(self.robot.body, body, self.margin_m, physicsClientId=self.client)
+        )
 
 
 def _timed(check, configurations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -108,19 +93,22 @@ def main(args: argparse.Namespace) -> int:
     configurations = np.concatenate([np.linspace(a, b, 10) for a, b in zip(ends[0::2], ends[1::2])])[:count]
     config = PathCheckConfig(check_self_collision=False)
     with Cell.build(fixtures=FIXTURE_NAMES) as cell, PathChecker(SimRobot(cell), config) as checker:
-        coal_scene = CoalScene(cell.layout, FIXTURE_NAMES, config.margin_m)
+        reference = PybulletScene(cell.layout, FIXTURE_NAMES, config.margin_m)
+        try:
+            theirs, theirs_us = _timed(lambda q: reference.free(q, FINGER_WIDTH_M), configurations)
+        finally:
+            reference.close()
         ours, ours_us = _timed(lambda q: checker.check(q[None], FINGER_WIDTH_M).collision_free, configurations)
-    theirs, theirs_us = _timed(lambda q: coal_scene.free(q, FINGER_WIDTH_M), configurations)
     both_free = ours & theirs
     count = len(configurations)
     rows = {
-        "pybullet (PathChecker, today)": CheckRow(count, int((~ours).sum()), float(np.median(ours_us)), float(np.median(ours_us[both_free]))),
-        "coal (Pinocchio GeometryModel)": CheckRow(count, int((~theirs).sum()), float(np.median(theirs_us)), float(np.median(theirs_us[both_free]))),
+        "coal (PathChecker)": CheckRow(count, int((~ours).sum()), float(np.median(ours_us)), float(np.median(ours_us[both_free]))),
+        "pybullet (getClosestPoints, the reference)": CheckRow(count, int((~theirs).sum()), float(np.median(theirs_us)), float(np.median(theirs_us[both_free]))),
     }
     agreement = {
         "agree": int((ours == theirs).sum()),
-        "only_pybullet_collides": int((~ours & theirs).sum()),
-        "only_coal_collides": int((ours & ~theirs).sum()),
+        "only_pybullet_collides": int((ours & ~theirs).sum()),
+        "only_coal_collides": int((~ours & theirs).sum()),
     }
     print(f"| checker ({count} configurations, 5 mm margin) | in collision | median per configuration [us] | median, free ones [us] |")
     print("|---|---|---|---|")

@@ -59,6 +59,11 @@ def _cylinder_between(a_W: np.ndarray, b_W: np.ndarray, radius_m: float) -> Part
     return Part(make_X(R_WP, 0.5 * (np.asarray(a_W) + b_W)), cylinder_radius_m=radius_m, cylinder_length_m=length)
 
 
+def floor_parts(layout: CellLayout) -> list[Part]:
+    """A 6 m square slab whose top is the floor plane, z = -table height."""
+    return [_box(np.array([0.0, 0.0, -layout.table.height_m - 0.05]), (6.0, 6.0, 0.1))]
+
+
 def table_parts(layout: CellLayout) -> list[Part]:
     t = layout.table
     return [_box(np.array([*t.center_xy, -0.5 * t.height_m]), (*t.size_xy, t.height_m))]
@@ -128,8 +133,7 @@ def create_static_body(client: int, parts: list[Part], surface: Surface) -> int:
 
 
 def create_floor(client: int, layout: CellLayout) -> int:
-    """A 6 m square slab whose top is the floor plane, z = -table height."""
-    return create_static_body(client, [_box(np.array([0.0, 0.0, -layout.table.height_m - 0.05]), (6.0, 6.0, 0.1))], FLOOR)
+    return create_static_body(client, floor_parts(layout), FLOOR)
 
 
 def create_table(client: int, layout: CellLayout) -> int:
