@@ -56,3 +56,26 @@ def test_folded_arm_is_caught_and_pybullet_agrees():
         assert min(distance_m(Q_HOME, *pair) for pair in checker.checked_pairs) > 0.01
     finally:
         pybullet.disconnect(physicsClientId=client)
+
+
+def test_every_link_collides_as_the_convex_hull_of_its_mesh():
+    """Far out along any direction, a probe is as far from a link's shape as from the plane through its
+    mesh's farthest vertex (a shape made of a non-convex mesh's own triangles gets its supports wrong:
+    link 6 came out 13 cm short), in the self-collision checker and the path checker (1 mm margin)."""
+    import coal
+
+    from kpam_bt.motion import path_check
+
+    far_m = 100.0
+    directions = np.random.default_rng(0).normal(size=(40, 3))
+    directions /= np.linalg.norm(directions, axis=1)[:, None]
+    probe = coal.Sphere(1e-3)
+    for geometry_model, margin_m in ((self_collision_checker().geometry_model, 0.0), (path_check._panda_hulls(), path_check.MARGIN_M)):
+        for link in geometry_model.geometryObjects:
+            with open(link.meshPath) as mesh:
+                vertices = np.array([[float(x) for x in line.split()[1:4]] for line in mesh if line.startswith("v ")])
+            for d in directions:
+                distance = coal.distance(
+                    link.geometry, coal.Transform3s(), probe, coal.Transform3s(np.eye(3), far_m * d), coal.DistanceRequest(), coal.DistanceResult()
+                )
+                assert distance == pytest.approx(far_m - 1e-3 - np.max(vertices @ d) - margin_m, abs=1e-3), link.name

@@ -33,7 +33,7 @@ class SelfCollisionChecker:
             panda.model, str(urdf), pin.GeometryType.COLLISION, package_dirs=str(urdf.parent)
         )
         for geometry in self.geometry_model.geometryObjects:
-            geometry.geometry.buildConvexRepresentation(False)
+            geometry.geometry.buildConvexHull(True, "Qt")  # buildConvexRepresentation keeps every vertex of a non-convex mesh: wrong supports
             geometry.geometry = geometry.geometry.convex
         self.geometry_model.addAllCollisionPairs()
         # (first, second) index pairs, copied out: the live list's elements move as pairs are removed
