@@ -5,10 +5,11 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from scipy.spatial.transform import Rotation
 
-from kpam_bt.kpam.preference import MinimalRotation, ResidualPreference
+from kpam_bt.kpam.preference import MinimalRotation, ResidualPreference, twist_about
 from kpam_bt.kpam.problem import KeypointsError, approach_transform, build_problem
 from kpam_bt.kpam.sampling import mug_keypoints_O, random_keypoints_W, shoe_keypoints_O
 from kpam_bt.kpam import slsqp
@@ -359,8 +360,8 @@ def test_newton_curvature_matches_differences(name):
 
 
 def test_results_depend_on_the_input_only():
-    """The problem's QP object is reused across solves, its preconditioner recomputed at each
-    solve's first QP: a solve repeated after others gives the same bits."""
+    """The problem's QP object is reused across solves (updated, without a preconditioner that
+    could carry state over): a solve repeated after others gives the same bits."""
     problem = build_problem(load_task("shoe_on_rack").kpam, fixture_frames())
     rng = np.random.default_rng(17)
     keypoints = [random_keypoints_W("shoe", rng) for _ in range(4)]
@@ -376,7 +377,8 @@ def test_results_depend_on_the_input_only():
 
 def test_the_mug_on_rack_fit_is_its_optimum():
     """Point costs about one held point: the rigid fit holding the handle on the peg is the optimum
-    (orthogonal Procrustes), which the KKT check certifies without a QP; SLSQP from elsewhere agrees."""
+    (orthogonal Procrustes), returned without the SQP; the SQP started there certifies it without a
+    QP, and SLSQP from elsewhere agrees."""
     task = load_task("mug_on_rack")
     problem = build_problem(task.kpam, fixture_frames())
     rng = np.random.default_rng(18)
@@ -384,6 +386,9 @@ def test_the_mug_on_rack_fit_is_its_optimum():
         keypoints = random_keypoints_W("mug", rng)
         ours = solve_problem(problem, keypoints)
         assert ours.status == "optimal" and ours.iterations == 0
+        checked = solve_problem(problem, keypoints, initial_T=ours.T_action)
+        assert checked.status == "optimal" and checked.iterations == 0
+        np.testing.assert_array_equal(checked.T_action, ours.T_action)
         reference = solve_slsqp(reference_problem(task.kpam, keypoints, fixture_frames()), np.eye(4), analytic=True)
         if reference.success and reference.max_violation <= 1e-6:
             assert ours.cost <= reference.cost + 1e-9
@@ -403,3 +408,14 @@ def test_the_newton_start_lowers_the_merit():
         assert start.cost + start.violation <= candidate.cost + candidate.violation
         lowered += start.cost + start.violation < candidate.cost + candidate.violation
     assert lowered >= 10
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-5, 1e-4, 1e-2, 1.0, 3.0])
+def test_twist_about_is_pinocchios_exp6_about_the_centre(scale):
+    """The closed-form exp6 (Taylor series for tiny rotations) matches Pinocchio's to rounding."""
+    rng = np.random.default_rng(20)
+    for _ in range(20):
+        xi, center = scale * rng.normal(size=6), rng.normal(size=3)
+        expected = pin.exp6(xi).homogeneous
+        expected[:3, 3] += center - expected[:3, :3] @ center
+        np.testing.assert_allclose(twist_about(xi, center), expected, rtol=0.0, atol=1e-14)

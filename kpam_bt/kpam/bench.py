@@ -6,8 +6,10 @@ finite-difference gradients (`slsqp`, the baseline `speedup_vs_slsqp` and `cost_
 refer to) and with analytic gradients (`slsqp_analytic`, a stronger baseline); each SLSQP time
 includes building its reference problem and that start. Then by Drake's default solver from that
 start when pydrake is installed (the `bench` extra; `speedup_vs_drake` and `cost_gap_vs_drake` in
-details). Solvers alternate problem by problem, so machine load hits all alike. A progress bar goes
-to stderr. A solve succeeds when it
+details). Solvers alternate problem by problem, so machine load hits all alike, and their order
+rotates by one solver per problem, so each runs first and after each of the others equally often
+(a solver is slower right after another has filled the caches with its own code and data; with a
+fixed order ours always ran after Drake). A progress bar goes to stderr. A solve succeeds when it
 reports success and violates no constraint by more than 1e-6. Costs are compared with the
 reference's own formulas. With --json the last line is {"tasks": {TASK: {"ours": {"median_ms",
 "p99_ms", "success_rate"}, "slsqp": {...}, "drake": {...} or null, "speedup_vs_slsqp",
@@ -84,24 +86,35 @@ def bench_task(name: str, count: int, seed: int, progress: tqdm) -> dict:
     solve_drake = _drake_solver()
     ours, slsqp, analytic, drake = _Series(), _Series(), _Series(), _Series()
     worst_violation = 0.0
-    for _ in range(count):
+    for index in range(count):
         keypoints = random_keypoints_W(task.category, rng)
-        solution = solve_problem(problem, keypoints)
-        for series, gradients in ((slsqp, False), (analytic, True)):
-            start_s = time.perf_counter()
-            start_T = initial_guess(problem, keypoints)
+        start_T = initial_guess(problem, keypoints)  # Drake's start; each SLSQP run computes its own, timed
+
+        def run_ours() -> None:
+            nonlocal worst_violation
+            solution = solve_problem(problem, keypoints)
             reference = reference_problem(task.kpam, keypoints, frames)
-            result = solve_slsqp(reference, start_T, analytic=gradients)
+            ours.add(solution.solve_time_s, solution.status == "optimal" and solution.max_violation <= VIOLATION_TOL,
+                     reference.cost(solution.T_action[:3, :3], solution.T_action[:3, 3]))
+            worst_violation = max(worst_violation, solution.max_violation)
+
+        def run_slsqp(series: _Series, gradients: bool) -> None:
+            start_s = time.perf_counter()
+            result = solve_slsqp(reference_problem(task.kpam, keypoints, frames), initial_guess(problem, keypoints),
+                                 analytic=gradients)
             series.add(time.perf_counter() - start_s, result.success and result.max_violation <= VIOLATION_TOL,
                        result.cost)
-        ours_cost = reference.cost(solution.T_action[:3, :3], solution.T_action[:3, 3])
-        ours.add(solution.solve_time_s, solution.status == "optimal" and solution.max_violation <= VIOLATION_TOL,
-                 ours_cost)
-        worst_violation = max(worst_violation, solution.max_violation)
+
+        def run_drake() -> None:
+            result = solve_drake(task.kpam, keypoints, start_T, frames)
+            drake.add(result.solve_time_s, result.success and result.max_violation <= VIOLATION_TOL, result.cost)
+
+        runs = [run_ours, lambda: run_slsqp(slsqp, False), lambda: run_slsqp(analytic, True)]
         if solve_drake is not None:
-            drake_result = solve_drake(task.kpam, keypoints, start_T, frames)
-            drake.add(drake_result.solve_time_s, drake_result.success and drake_result.max_violation <= VIOLATION_TOL,
-                      drake_result.cost)
+            runs.append(run_drake)
+        shift = index % len(runs)
+        for run in runs[shift:] + runs[:shift]:
+            run()
         progress.update()
     gaps, analytic_gaps = _gaps(ours, slsqp), _gaps(ours, analytic)
     drake_gaps = _gaps(ours, drake) if solve_drake is not None else np.zeros(0)

@@ -8,6 +8,7 @@ the spec's own terms chooses, say, the yaw of a mug on a shelf without moving an
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -61,7 +62,31 @@ class ResidualPreference:
 
 
 def twist_about(xi: np.ndarray, center_W: np.ndarray) -> np.ndarray:
-    """X_Wc exp6(xi) X_cW: the rigid motion of twist xi = (v, w) expressed at the point c_W (4x4)."""
-    M = pin.exp6(xi).homogeneous
-    M[:3, 3] += center_W - M[:3, :3].dot(center_W)
-    return M
+    """X_Wc exp6(xi) X_cW: the rigid motion of twist xi = (v, w) expressed at the point c_W (4x4).
+
+    exp6 in closed form, in Python floats (the solver calls it once per step; a library call
+    costs more than the arithmetic): with theta = |w| and W = [w]x,
+    R = I + A W + B W^2 and t = (I + B W + C W^2) v + c - R c, where A = sin(theta) / theta,
+    B = (1 - cos(theta)) / theta^2, C = (theta - sin(theta)) / theta^3 (Taylor series below
+    theta^2 = 1e-8, where they are exact to rounding).
+    """
+    v0, v1, v2, w0, w1, w2 = xi.tolist()
+    c0, c1, c2 = center_W.tolist()
+    square = w0 * w0 + w1 * w1 + w2 * w2
+    if square < 1e-8:
+        A = 1.0 - square / 6.0 * (1.0 - square / 20.0)
+        B = 0.5 - square / 24.0 * (1.0 - square / 30.0)
+        C = 1.0 / 6.0 - square / 120.0 * (1.0 - square / 42.0)
+    else:
+        theta = math.sqrt(square)
+        sin = math.sin(theta)
+        A, B, C = sin / theta, (1.0 - math.cos(theta)) / square, (theta - sin) / (square * theta)
+    # W^2 = w w^T - theta^2 I
+    q00, q11, q22, q01, q02, q12 = w0 * w0 - square, w1 * w1 - square, w2 * w2 - square, w0 * w1, w0 * w2, w1 * w2
+    r00, r01, r02 = 1.0 + B * q00, B * q01 - A * w2, B * q02 + A * w1
+    r10, r11, r12 = B * q01 + A * w2, 1.0 + B * q11, B * q12 - A * w0
+    r20, r21, r22 = B * q02 - A * w1, B * q12 + A * w0, 1.0 + B * q22
+    t0 = v0 + B * (w1 * v2 - w2 * v1) + C * (q00 * v0 + q01 * v1 + q02 * v2) + c0 - (r00 * c0 + r01 * c1 + r02 * c2)
+    t1 = v1 + B * (w2 * v0 - w0 * v2) + C * (q01 * v0 + q11 * v1 + q12 * v2) + c1 - (r10 * c0 + r11 * c1 + r12 * c2)
+    t2 = v2 + B * (w0 * v1 - w1 * v0) + C * (q02 * v0 + q12 * v1 + q22 * v2) + c2 - (r20 * c0 + r21 * c1 + r22 * c2)
+    return np.array([[r00, r01, r02, t0], [r10, r11, r12, t1], [r20, r21, r22, t2], [0.0, 0.0, 0.0, 1.0]])

@@ -147,8 +147,7 @@ class _Compiled:
         self.constant[:, 6] = -row_scale * problem.offset_W
         self.constant[:, 10] = problem.delta
         self.sN_T = np.ascontiguousarray(self.sN.T)
-        self.unit_rows = np.flatnonzero(problem.unit)
-        self.has_units = len(self.unit_rows) > 0
+        self.unit_rows = np.flatnonzero(problem.unit).tolist()
         self.cost_axis_rows = np.flatnonzero(problem.unit[:C])
         self.cost_point_rows = np.flatnonzero(~problem.unit[:C])
         # The twist's centre: keypoints held by point equalities if any (rotating about them leaves
@@ -223,7 +222,7 @@ class _Compiled:
             pattern = np.zeros(len(problem.keypoints))
             pattern[start], pattern[end] = -1.0, 1.0
             rows.append(next(i for i in self.unit_rows if np.array_equal(problem.select[i], pattern)))
-        self.axis_rows, self.axis_goals = rows, [t_W for _, _, t_W in problem.axis_targets]
+        self.axis_rows, self.axis_goals = rows, [t_W.tolist() for _, _, t_W in problem.axis_targets]
         self.guess_goal = weights @ goals if len(index) else None  # None: keep the source in place
         n_keypoints = len(problem.keypoints)
         return (weights @ selection if len(index) else np.full(n_keypoints, 1.0 / n_keypoints))[None]
@@ -232,7 +231,7 @@ class _Compiled:
 class _Iterate:
     """One T with its evaluation: `out` is M @ T.ravel() (see `_Compiled`), E its (K, _ROW) rows."""
 
-    __slots__ = ("T", "out", "E", "c", "cost", "violation", "nonlinear", "_constraints")
+    __slots__ = ("T", "out", "E", "c", "cost", "linear_values", "violation", "nonlinear", "_constraints")
 
     def __init__(self, T: np.ndarray, out: np.ndarray, K: int):
         self.T, self.out = T, out
@@ -252,12 +251,13 @@ class _Model:
         points = b.keypoint_map.dot(P)  # see `_Compiled.keypoint_map`
         X, Xt, pivot_O, mean = points[: b.K], points[b.K: 2 * b.K], points[2 * b.K], points[2 * b.K + 1]
         self.guess_points = points[2 * b.K + 2:]
-        if b.has_units:
-            axes = X[b.unit_rows]
-            squares = (axes * axes).sum(axis=1)
-            if min(squares.tolist()) < 1e-18:
+        for row in b.unit_rows:  # a few rows: Python floats beat NumPy's per-call cost
+            a0, a1, a2 = X[row].tolist()
+            square = a0 * a0 + a1 * a1 + a2 * a2
+            if square < 1e-18:
                 raise KeypointsError("keypoints: an axis of the spec joins two keypoints at the same position")
-            X[b.unit_rows] = axes / np.sqrt(squares)[:, None]
+            inverse = 1.0 / math.sqrt(square)
+            X[row] = Xt[row] = (a0 * inverse, a1 * inverse, a2 * inverse)  # directions: x - delta p_c = x
         self.X = X
         mean_square = float(np.vdot(P, P)) / len(P)
         m0, m1, m2 = mean.tolist()
@@ -267,8 +267,6 @@ class _Model:
         inverse_size = 1.0 / self.size_m
         self.scale = np.array([1.0, 1.0, 1.0, inverse_size, inverse_size, inverse_size])
         K = b.K
-        if b.has_units:
-            Xt[b.unit_rows] = X[b.unit_rows]
         Xt *= inverse_size
         M = b.M_template.copy()  # [output, a, j] flat: the coefficient of T[a, j]
         M[b.M_index] = b.M_constant * points[: 2 * K + 1].ravel()[b.M_source]  # see `_compile_point_entries`
@@ -279,7 +277,7 @@ class _Model:
         e = _Iterate(T, self.M.dot(T.ravel()), b.K)
         r = e.out[b.cost_values]
         e.cost = float(r.dot(r))
-        values = e.out[b.constraint_values].tolist()
+        e.linear_values = values = e.out[b.constraint_values].tolist()  # g, then the linear h
         e.violation = sum(map(abs, values[: b.Q])) + sum(v for v in values[b.Q:] if v > 0.0)
         if b.nonlinear:
             e.nonlinear = self._nonlinear(e.E)
@@ -376,18 +374,18 @@ def _rigid_fit(model: _Model) -> tuple[np.ndarray, float, np.ndarray]:
     points are collinear) and the targets' principal direction (the axis a poorly determined fit
     rolls about)."""
     U, sigma, Vt, _ = dgesdd(model.guess_points[:3])
-    R = U.dot(Vt)
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    R = U.dot(Vt).tolist()
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
     if r00 * (r11 * r22 - r12 * r21) - r01 * (r10 * r22 - r12 * r20) + r02 * (r10 * r21 - r11 * r20) < 0.0:
         U[:, 2] = -U[:, 2]  # a reflection: flip the weakest direction
-        R = U.dot(Vt)
+        R = U.dot(Vt).tolist()
     sigma_0, sigma_1, _ = sigma.tolist()
     return _transform(R, model.b.fit_target, model.guess_points[3]), sigma_1 / max(sigma_0, 1e-300), U[:, 0]
 
 
-def _transform(R: np.ndarray, goal: np.ndarray, source: np.ndarray) -> np.ndarray:
-    """The 4x4 [R, goal - R source]."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+def _transform(R: Sequence[Sequence[float]], goal: np.ndarray, source: np.ndarray) -> np.ndarray:
+    """The 4x4 [R, goal - R source], R's rows as Python floats."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
     (g0, g1, g2), (s0, s1, s2) = goal.tolist(), source.tolist()
     return np.array([[r00, r01, r02, g0 - r00 * s0 - r01 * s1 - r02 * s2],
                      [r10, r11, r12, g1 - r10 * s0 - r11 * s1 - r12 * s2],
@@ -401,19 +399,19 @@ def _rotations_about(axis: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(angles_rad)[:, None, None] * K + (1.0 - np.cos(angles_rad))[:, None, None] * (K @ K)
 
 
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation taking unit vector a to unit vector b: I + [v]x + [v]x^2 / (1 + a.b),
+def _rotation_between(a: np.ndarray, b: Sequence[float]) -> list[list[float]]:
+    """The smallest rotation (rows) taking unit vector a to unit vector b: I + [v]x + [v]x^2 / (1 + a.b),
     v = a x b, written out ([v]x^2 = v v^T - |v|^2 I)."""
-    (a0, a1, a2), (b0, b1, b2) = a.tolist(), b.tolist()
+    (a0, a1, a2), (b0, b1, b2) = a.tolist(), b
     v0, v1, v2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
     cos = a0 * b0 + a1 * b1 + a2 * b2
     if cos < -1.0 + 1e-12:
         axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a0) < 0.9 else [0.0, 1.0, 0.0])
-        return _rotations_about(axis / np.linalg.norm(axis), np.array([np.pi]))[0]
+        return _rotations_about(axis / np.linalg.norm(axis), np.array([np.pi]))[0].tolist()
     k = 1.0 / (1.0 + cos)
-    return np.array([[1.0 - k * (v1 * v1 + v2 * v2), k * v0 * v1 - v2, k * v0 * v2 + v1],
-                     [k * v0 * v1 + v2, 1.0 - k * (v0 * v0 + v2 * v2), k * v1 * v2 - v0],
-                     [k * v0 * v2 - v1, k * v1 * v2 + v0, 1.0 - k * (v0 * v0 + v1 * v1)]])
+    return [[1.0 - k * (v1 * v1 + v2 * v2), k * v0 * v1 - v2, k * v0 * v2 + v1],
+            [k * v0 * v1 + v2, 1.0 - k * (v0 * v0 + v2 * v2), k * v1 * v2 - v0],
+            [k * v0 * v2 - v1, k * v1 * v2 + v0, 1.0 - k * (v0 * v0 + v1 * v1)]]
 
 
 _HALF_TURNS = (np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0]))
@@ -552,14 +550,12 @@ def _start(problem: KpamProblem, model: _Model, settings: SolverSettings) -> _It
     """
     e = model.evaluate(np.ascontiguousarray(_best_guess(problem, model)))
     b = model.b
-    if b.fit_is_optimum:
+    if b.fit_is_optimum or e.cost <= 1e-24:
         return e
     weights = b.row_weights
     weights[b.C:] = 0.0  # no constraint's curvature: their multipliers are the SQP's to find
     damping = settings.damping * _EYE6
     for _ in range(_NEWTON_STARTS):
-        if e.cost <= 1e-24:
-            break
         Jr_r = e.E[: b.C, :7]
         normal = Jr_r.T.dot(Jr_r)
         H = 2.0 * normal[:6, :6] + damping
@@ -571,7 +567,7 @@ def _start(problem: KpamProblem, model: _Model, settings: SolverSettings) -> _It
         if trial.cost + trial.violation >= e.cost + e.violation:
             break
         e = trial
-        if e.violation > settings.feasibility_tol:
+        if e.violation > settings.feasibility_tol or e.cost <= 1e-24:
             break
     return e
 
@@ -586,9 +582,10 @@ class _QP:
     """One proxsuite dense QP in the six (scaled) twist coordinates, initialised once and then updated.
 
     The trust region is six rows of the inequality block (-box <= zeta <= box) after the
-    linearised inequalities. `fresh` asks the next solve to recompute the preconditioner from its
-    own data (which makes it independent of earlier problems: proxsuite then returns the same
-    result as a newly initialised QP).
+    linearised inequalities. No preconditioner: the data is already scaled (zeta in metres of
+    keypoint motion, H normalised to a largest diagonal entry of 1, unit row normals), Ruiz
+    equilibration cost more than the solve, and without it no state carries over between
+    updates, so a result depends on its QP only.
     """
 
     def __init__(self, n_eq: int, n_in: int, settings: SolverSettings):
@@ -609,7 +606,6 @@ class _QP:
         self.upper = np.zeros(n_in + 6)
         self.zeros = (np.zeros(6), np.zeros(n_eq), np.zeros(n_in + 6))
         self.initialised = False
-        self.fresh = True
         self.damping = settings.damping * _EYE6  # the Levenberg-Marquardt term of the QP's Hessian
 
     def solve(self, H, grad, G, g, C, h, box,
@@ -618,7 +614,7 @@ class _QP:
         """The step, equality and inequality multipliers (trust-region rows last); None when the
         linearised constraints conflict. Starts from `guess` (x, y, z) when given, else from zero.
 
-        A failed solve is retried once from scratch (fresh preconditioner, no guess).
+        A failed solve is retried once from scratch (a new initialisation, no guess).
         """
         n_in = self.n_in
         self.C[:n_in] = C
@@ -627,11 +623,10 @@ class _QP:
         A, b = (G, -g) if self.n_eq else (None, None)
         for retry in (False, True):
             if retry or not self.initialised:
-                self.qp.init(H, grad, A, b, self.C, self.lower, self.upper)
+                self.qp.init(H, grad, A, b, self.C, self.lower, self.upper, compute_preconditioner=False)
                 self.initialised = True
             else:
-                self.qp.update(H, grad, A, b, self.C, self.lower, self.upper, update_preconditioner=self.fresh)
-            self.fresh = False
+                self.qp.update(H, grad, A, b, self.C, self.lower, self.upper, update_preconditioner=False)
             self.qp.solve(*(self.zeros if retry or guess is None else guess))
             results = self.qp.results
             if results.info.status == _SOLVED:  # views into proxsuite's results, valid until its next solve
@@ -753,14 +748,12 @@ def _finish(model: _Model, e: _Iterate, status: str, iterations: int, start_s: f
     values = [0.0] * len(b.wheres)  # each term's cost, or its largest violation
     for term, r in zip(b.cost_term, e.out[b.cost_values].tolist()):
         values[term] += r * r
-    constraint_values = e.out[b.constraint_values].tolist()
-    per_row = [abs(v) for v in constraint_values[: b.Q]] + constraint_values[b.Q:]
+    per_row = [abs(v) for v in e.linear_values[: b.Q]] + e.linear_values[b.Q:]
     if b.nonlinear:
         per_row += e.nonlinear[0].tolist()
     for term, v in zip(b.constraint_term, per_row):
         values[term] = max(values[term], v)
-    violations = [v for v, is_cost in zip(values, b.is_cost_term) if not is_cost]
-    max_violation = max(violations, default=0.0)
+    max_violation = max([0.0, *per_row])  # each constraint term's value is its rows' largest, from 0
     conflicting: tuple[str, ...] = ()
     if max_violation > settings.violation_tol:
         status = "infeasible"
@@ -778,13 +771,11 @@ def _finish(model: _Model, e: _Iterate, status: str, iterations: int, start_s: f
     )
 
 
-def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings,
-         at_fit: bool = False) -> tuple[_Iterate, str, int]:
+def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings) -> tuple[_Iterate, str, int]:
     """The trust-region SQP from iterate `e`: the final iterate, its status and the QPs solved.
 
     The QP's Hessian is the Lagrangian's (Gauss-Newton plus the rows' second-order terms) where
-    that is positive definite, else Gauss-Newton; Gauss-Newton alone for the first check of a
-    start that is the problem's closed-form optimum (`at_fit`; see `_Compiled.fit_is_optimum`).
+    that is positive definite, else Gauss-Newton.
 
     Everything is in the scaled twist zeta (see `_Model`); the QP's objective is also normalised
     so that its absolute tolerances mean the same near convergence (tiny gradients) as far from
@@ -792,7 +783,6 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings,
     """
     if e.cost <= 1e-24 and e.violation <= settings.feasibility_tol:
         return e, "optimal", 0  # a sum of squares at zero (to rounding), feasible: nothing is better
-    qp.fresh = True  # a preconditioner from this solve's data: a result depends on its input only
     b = model.b
     rho, radius, restored = 1.0, settings.trust_radius_m, False
     rotation_cap = settings.max_rotation_rad * model.size_m
@@ -809,15 +799,14 @@ def _sqp(model: _Model, e: _Iterate, qp: _QP, settings: SolverSettings,
         H = 2.0 * normal[:6, :6] + qp.damping
         if b.has_norm:  # the norm constraints' curvature, weighted by their last multipliers
             H += np.einsum("g,gab->ab", np.maximum(z[b.I: b.I + model.p.n_norm], 0.0), e.nonlinear[2])
-        if iteration or not at_fit:
-            # The Lagrangian's second-order terms: each cost residual's times 2 r, each
-            # constraint's times its last multiplier; kept when the sum stays positive definite.
-            row_weights[: b.C] = 2.0 * Jr_r[:, 6]
-            row_weights[b.eq], row_weights[b.ineq] = y, z[: b.I]
-            if b.nonlinear:
-                row_weights[b.norm.start:] = e.nonlinear[3] * np.concatenate(
-                    [np.repeat(z[b.I: b.I + model.p.n_norm], 3), z[b.I + model.p.n_norm:]])
-            H = _newton(model, e, H, row_weights)
+        # The Lagrangian's second-order terms: each cost residual's times 2 r, each
+        # constraint's times its last multiplier; kept when the sum stays positive definite.
+        row_weights[: b.C] = 2.0 * Jr_r[:, 6]
+        row_weights[b.eq], row_weights[b.ineq] = y, z[: b.I]
+        if b.nonlinear:
+            row_weights[b.norm.start:] = e.nonlinear[3] * np.concatenate(
+                [np.repeat(z[b.I: b.I + model.p.n_norm], 3), z[b.I + model.p.n_norm:]])
+        H = _newton(model, e, H, row_weights)
         grad = 2.0 * normal[:6, 6]
         rotation_box = min(radius, rotation_cap)
         box = np.array([radius, radius, radius, rotation_box, rotation_box, rotation_box])
@@ -961,10 +950,14 @@ def solve_problem(
     """
     start_s = time.perf_counter()
     model = _Model(problem, keypoint_matrix(problem, keypoints_W))
-    e = (_start(problem, model, settings) if initial_T is None
-         else model.evaluate(np.ascontiguousarray(np.array(initial_T, float))))
-    e, status, iterations = _sqp(model, e, _workspace_qp(problem, settings), settings,
-                                 at_fit=initial_T is None and model.b.fit_is_optimum)
+    if initial_T is None:
+        e = _start(problem, model, settings)
+        # The start is then the closed-form optimum: the SQP would only certify it.
+        e, status, iterations = (e, "optimal", 0) if model.b.fit_is_optimum else _sqp(
+            model, e, _workspace_qp(problem, settings), settings)
+    else:
+        e = model.evaluate(np.ascontiguousarray(np.array(initial_T, float)))
+        e, status, iterations = _sqp(model, e, _workspace_qp(problem, settings), settings)
     if preference is not None and status == "optimal":
         e, more = _prefer(model, e, preference, settings)
         iterations += more
