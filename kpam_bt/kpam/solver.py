@@ -14,8 +14,9 @@ order, and solves
     min_zeta  1/2 zeta^T H zeta + grad^T zeta
     s.t.      g + G zeta = 0,  h + C zeta <= 0,  |zeta|_inf <= Delta
 
-with proxsuite's dense solver: one QP object per problem, its preconditioner recomputed at each
-solve's first QP (so a result depends on its input only) and updated after. Each QP is
+with proxsuite's dense solver: one QP object per problem, initialised once and updated, with no
+preconditioner (the data is scaled already, and none carries state between solves, so a result
+depends on its input only). Each QP is
 warm-started with a primal-dual guess: the KKT solution (one small linear solve, `_kkt_guess`)
 with the previous QP's active set held, corrected by up to three active-set changes; proxsuite
 accepts a right guess without iterating and iterates from a wrong one. Every step the SQP takes
@@ -41,7 +42,9 @@ problems are tiny (6 unknowns, tens of rows), so a solve's time is the count of 
 (microseconds each), not arithmetic: the code keeps that count low (one product per
 evaluation, LAPACK called directly, Python floats for 3-vectors).
 
-Initial guess: the best of `initial_guesses`, refined by Newton steps on the cost (`_start`). A
+Initial guess: the best of `initial_guesses`, refined by Newton steps on the cost (`_start`).
+Where that guess is the closed-form optimum (point costs about at most one held point:
+`_Compiled.fit_is_optimum`) it is the solution, with no SQP. A
 secondary preference is minimised afterwards, only along the directions the spec leaves free
 (`_prefer`).
 """
@@ -596,9 +599,9 @@ class _QP:
         # The default certificates (1e-4) fire on feasible QPs whose data is millimetres.
         qp_settings.eps_primal_inf = qp_settings.eps_dual_inf = 1e-14
         qp_settings.max_iter = 500
-        qp_settings.check_duality_gap = True
-        qp_settings.eps_duality_gap_abs = settings.qp_eps_abs
-        qp_settings.eps_duality_gap_rel = 0.0
+        # No duality-gap test (proxsuite's default): with it, proxsuite iterates once even from an
+        # exact primal-dual guess; the SQP checks each step's optimality itself (`_converged`).
+        qp_settings.check_duality_gap = False
         qp_settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
         self.n_eq, self.n_in = n_eq, n_in
         self.C = np.vstack([np.zeros((n_in, 6)), np.eye(6)])
