@@ -21,6 +21,7 @@ object stays gripped while the arm moves.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,6 +83,9 @@ class TrajectoryExecution:
         self.expected_contact = expected_contact
         self._dt_s = robot.control_period_s
         self._steps = 0
+        # The reference at every step to the end and one past it (held there after), sampled at once.
+        steps_to_end = math.ceil(trajectory.duration_s / self._dt_s) + 1
+        self._q_ref, self._qd_ref = trajectory.sample_many(self._dt_s * np.arange(1, steps_to_end + 1))
         q = robot.joint_positions()
         self._detector = CollisionDetector(
             panda_model(), config.collision, self._dt_s, holding=holding, q_start=q, tau_ext_start=robot.external_torques()
@@ -116,7 +120,8 @@ class TrajectoryExecution:
         for _ in range(max_steps):
             self._steps += 1
             t = self._steps * self._dt_s
-            q_ref, qd_ref = self.trajectory.sample(t)
+            row = min(self._steps, len(self._q_ref)) - 1
+            q_ref, qd_ref = self._q_ref[row], self._qd_ref[row]
             self.robot.command_joints(q_ref, qd_ref)
             self.robot.step()
             q, qd = self.robot.joint_positions(), self.robot.joint_velocities()

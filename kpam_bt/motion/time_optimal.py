@@ -132,8 +132,3 @@ class TimeOptimalScaling:
             sdd = np.where(dt > 0.0, (sd1 - sd0) / dt, 0.0)
         s = np.minimum(self.s_grid[k] + sd0 * tau + 0.5 * sdd * tau**2, self.s_grid[k + 1])
         return s, sd0 + sdd * tau, sdd
-
-    def at(self, t: float) -> tuple[float, float, float]:
-        """(s, sd, sdd) at time t [s] from the start, clamped to [0, duration]."""
-        s, sd, sdd = self.at_many(np.array([t]))
-        return float(s[0]), float(sd[0]), float(sdd[0])

@@ -88,17 +88,17 @@ class TrapezoidScaling:
         v = self.acceleration_1_s2 * t_a
         return 2 * t_a + (1.0 - v * t_a) / v
 
-    def at(self, t: float) -> tuple[float, float, float]:
-        """(s, sd, sdd) at time t [s] from the start, clamped to [0, duration]."""
+    def at_many(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, sd, sdd) at the times t [s] from the start (clamped to [0, duration])."""
         a, t_a, T = self.acceleration_1_s2, self.accel_time_s, self.duration_s
         v = a * t_a
-        t = min(max(t, 0.0), T)
-        if t < t_a:
-            return 0.5 * a * t * t, a * t, a
-        if t <= T - t_a:
-            return 0.5 * v * t_a + v * (t - t_a), v, 0.0
+        t = np.clip(np.asarray(t, float), 0.0, T)
         r = T - t
-        return 1.0 - 0.5 * a * r * r, a * r, -a
+        accelerating, cruising = t < t_a, t <= T - t_a
+        s = np.where(accelerating, 0.5 * a * t * t, np.where(cruising, 0.5 * v * t_a + v * (t - t_a), 1.0 - 0.5 * a * r * r))
+        sd = np.where(accelerating, a * t, np.where(cruising, v, a * r))
+        sdd = np.where(accelerating, a, np.where(cruising, 0.0, -a))
+        return s, sd, sdd
 
 
 def _fit_scaling(d1_max: np.ndarray, d2_max: np.ndarray, limits: JointSpeedLimits) -> TrapezoidScaling:
@@ -120,10 +120,10 @@ class LinearPath:
     q_from: np.ndarray
     q_to: np.ndarray
 
-    def at(self, s: float) -> tuple[np.ndarray, np.ndarray]:
-        """(q, dq/ds) at s."""
+    def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q, dq/ds) at the path parameters s (M,): (M, 7) each."""
         dq = self.q_to - self.q_from
-        return self.q_from + s * dq, dq
+        return self.q_from + np.multiply.outer(s, dq), np.broadcast_to(dq, (len(s), len(dq)))
 
     def derivative_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(max|q'|, max|q''|) per joint over s in [0, 1]."""
@@ -142,7 +142,8 @@ class SplinePath:
         s = np.concatenate([[0.0], np.cumsum(chord)]) / chord.sum()
         return cls(CubicSpline(s, waypoints, axis=0))
 
-    def at(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+    def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q, dq/ds) at the path parameters s (M,): (M, 7) each."""
         return self.spline(s), self.spline(s, 1)
 
     def derivative_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -181,16 +182,17 @@ class TrajectoryPiece:
     def end_s(self) -> float:
         return self.start_s + self.scaling.duration_s
 
-    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        s, sd, _ = self.scaling.at(t - self.start_s)
+    def sample_many(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q, qd) at the trajectory's times t (M,): (M, 7) each."""
+        s, sd, _ = self.scaling.at_many(t - self.start_s)
         q, dq_ds = self.path.at(s)
-        return q, dq_ds * sd
+        return q, dq_ds * sd[:, None]
 
     def path_samples(self, max_step_rad: float) -> np.ndarray:
         """Configurations along the path, no joint moving more than max_step_rad between two."""
         d1, _ = self.path.derivative_bounds()
         n = max(1, math.ceil(float(d1.max()) / max_step_rad))
-        return np.array([self.path.at(s)[0] for s in np.linspace(0.0, 1.0, n + 1)])
+        return self.path.at(np.linspace(0.0, 1.0, n + 1))[0]
 
 
 @dataclass(frozen=True)
@@ -210,12 +212,23 @@ class JointTrajectory:
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(q [rad], qd [rad/s]) at time t [s]; held at the ends outside [0, duration_s]."""
+        q, qd = self.sample_many(np.array([t], dtype=float))
+        return q[0], qd[0]
+
+    def sample_many(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q, qd) at the times t (M,) [s], (M, 7) each: what `sample` gives at each, in one pass."""
+        t = np.asarray(t, dtype=float)
+        q = np.tile(self.q_start, (len(t), 1))
+        qd = np.zeros_like(q)
         if not self.pieces:
-            return self.q_start.copy(), np.zeros_like(self.q_start)
-        for piece in self.pieces:
-            if t <= piece.end_s:
-                return piece.sample(t)
-        return self.pieces[-1].sample(t)
+            return q, qd
+        ends = np.array([piece.end_s for piece in self.pieces])
+        owner = np.minimum(np.searchsorted(ends, t, side="left"), len(self.pieces) - 1)  # the first piece ending at or after t
+        for index, piece in enumerate(self.pieces):
+            mine = owner == index
+            if mine.any():
+                q[mine], qd[mine] = piece.sample_many(t[mine])
+        return q, qd
 
     def path_samples(self, max_step_rad: float = 0.01) -> np.ndarray:
         """The geometric path, densely: (M, 7), no joint moving more than max_step_rad between rows.
@@ -263,7 +276,7 @@ def concatenate(trajectories: list[JointTrajectory]) -> JointTrajectory:
     pieces: list[TrajectoryPiece] = []
     for trajectory in trajectories:
         offset = pieces[-1].end_s if pieces else 0.0
-        if pieces and np.max(np.abs(trajectory.q_start - pieces[-1].sample(pieces[-1].end_s)[0])) > 1e-6:
+        if pieces and np.max(np.abs(trajectory.q_start - pieces[-1].sample_many(np.array([pieces[-1].end_s]))[0][0])) > 1e-6:
             raise ValueError("trajectories to concatenate must start where the previous one ends")
         pieces.extend(replace(piece, start_s=piece.start_s + offset) for piece in trajectory.pieces)
     return JointTrajectory(trajectories[0].q_start, tuple(pieces))
