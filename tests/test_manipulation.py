@@ -95,8 +95,9 @@ def test_closing_on_air_fails_with_grasp_failed(mug_cell):
     status = run_to_end(motion, MAX_STEPS)
     assert status.state is MotionState.FAILED
     assert status.code is ErrorCode.GRASP_FAILED
-    assert motion.stage == "verify" and "closed" in status.reason
+    assert motion.stage == "closed" and "closed" in status.reason  # found out before anything is lifted
     assert toolbox.gripper.width_m() < 0.002
+    assert tool_pose_now(toolbox)[2, 3] < beside[2, 3] + 0.01  # the hand did not lift
 
 
 def test_stop_mid_motion_halts_the_arm_where_it_is(mug_cell):

@@ -216,3 +216,44 @@ def _geometric_segment(observation, category, expected_W=None, layout=None, fixt
     from kpam_bt.perception.segmentation import segment_object
 
     return segment_object(observation, expected_W, layout=layout, fixtures=fixtures, robot_parts=robot_parts)
+
+
+@pytest.mark.parametrize("or_anywhere", [True, False])
+def test_a_look_that_misses_the_expected_place_searches_the_whole_table_when_asked(or_anywhere):
+    """A failed grasp may push the object away: Perceive's look searches the same image over the whole table."""
+    from kpam_bt.perception.segmentation import ObjectNotFoundError
+    from kpam_bt.skills.perception_stage import Perception
+
+    asked = []
+
+    class Segmenter:
+        source = "scripted"
+
+        def segment(self, observation, expected_W, layout, fixtures, robot_parts):
+            asked.append(None if expected_W is None else tuple(expected_W))
+            if expected_W is not None:
+                raise ObjectNotFoundError("no mug within 0.2 m")
+            return SimpleNamespace(mask=np.ones((2, 2), bool), points_W=np.zeros((4, 3)))
+
+    class Detector:
+        source = "scripted"
+
+        def detect(self, observation, mask):
+            return "keypoints"
+
+    captures = []
+    robot = SimpleNamespace(
+        capture=lambda camera: captures.append(camera) or SimpleNamespace(camera=camera),
+        scene=SimpleNamespace(layout=None),
+        link_boxes=lambda: [],
+    )
+    perception = Perception(Segmenter(), Detector())
+    expected_W = np.array([0.5, 0.05, 0.05])
+    if or_anywhere:
+        view = perception.look(robot, "wrist", expected_W, (), or_anywhere=True)
+        assert view.keypoints == "keypoints" and asked == [(0.5, 0.05, 0.05), None]
+    else:
+        with pytest.raises(ObjectNotFoundError):
+            perception.look(robot, "wrist", expected_W, ())
+        assert asked == [(0.5, 0.05, 0.05)]
+    assert captures == ["wrist"]  # one image, searched twice

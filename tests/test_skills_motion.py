@@ -177,3 +177,85 @@ def test_a_carry_plan_that_collides_before_moving_is_unreachable_and_one_that_co
         assert outcome == Status.FAILURE
         error = Blackboard.get("/error")
         assert error.code is ErrorCode.UNREACHABLE and "no collision-free motion" in error.message
+
+
+class Holding:
+    """A gripper that senses a held object (the grasp check)."""
+
+    def grasp_check(self):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(held=True, reason=None)
+
+
+@pytest.mark.parametrize(
+    ("lift_off", "down", "outcome", "stages"),
+    [
+        (Countdown(10), Countdown(10), Status.SUCCESS, ["lift off", "back over the table", "down"]),
+        # the line up cannot be planned (nothing moved): the set-down goes on without it
+        (Countdown(0, ErrorCode.UNREACHABLE), Countdown(10), Status.SUCCESS, ["lift off", "back over the table", "down"]),
+        (Countdown(0, ErrorCode.COLLISION), Countdown(10), Status.SUCCESS, ["lift off", "back over the table", "down"]),
+        # struck something on the way up: that stands
+        (Countdown(10, ErrorCode.COLLISION), Countdown(10), Status.FAILURE, ["lift off"]),
+        # the arm stops short of the line's end, held up by the object on the table: set down
+        (Countdown(10), Countdown(10, ErrorCode.TIMEOUT), Status.SUCCESS, ["lift off", "back over the table", "down"]),
+        (Countdown(10), Countdown(10, ErrorCode.COLLISION), Status.FAILURE, ["lift off", "back over the table", "down"]),
+    ],
+)
+def test_set_down_lifts_off_what_it_struck_first_and_counts_a_line_down_stopped_short_as_set_down(
+    monkeypatch, lift_off, down, outcome, stages
+):
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    import kpam_bt.manipulation.carry as carry
+    from kpam_bt.skills.grasp import ExecutedGrasp
+    from kpam_bt.skills.set_down import SetDown
+
+    started = []
+
+    def stage(name, motion):
+        def factory(*args, **kwargs):
+            started.append(name)
+            return motion
+
+        return factory
+
+    monkeypatch.setattr(carry, "lift_off", stage("lift off", lift_off))
+    monkeypatch.setattr(carry, "move_tool_to", stage("back over the table", Countdown(10)))
+    monkeypatch.setattr(carry, "place_along", stage("down", down))
+    Blackboard.set("/grasp", ExecutedGrasp(candidate=None, index=0, X_WT_grasp=np.eye(4), held=SimpleNamespace()))
+    skill = SetDown(config=SetDown.Config(steps_per_tick=1000))
+    skill.setup(resources=Resources(robot=Robot(), extras={"toolbox": SimpleNamespace(gripper=Holding())}))
+    skill.tick_once()
+    assert skill.status == outcome
+    assert started == stages
+
+
+@pytest.mark.parametrize(("moved", "next_plan"), [(0, True), (5, False)])
+def test_a_retreat_whose_first_line_collides_before_moving_tries_the_next_line(monkeypatch, moved, next_plan):
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    import kpam_bt.manipulation.carry as carry
+    import kpam_bt.manipulation.stages as stages
+    from kpam_bt.skills.retreat import Retreat
+
+    lines = []
+
+    def retreat(toolbox, direction_W, distance_m):
+        lines.append(distance_m)
+        return Countdown(moved, ErrorCode.COLLISION) if len(lines) == 1 else Countdown(10)
+
+    monkeypatch.setattr(carry, "retreat", retreat)
+    monkeypatch.setattr(stages, "tool_pose_now", lambda toolbox: np.eye(4))
+    monkeypatch.setattr(stages, "free_motion", lambda toolbox, q, what: Countdown(10))
+    skill = Retreat(config=Retreat.Config(steps_per_tick=1000))
+    skill.setup(resources=Resources(robot=Robot(), extras={"toolbox": SimpleNamespace()}))
+    skill.tick_once()
+    if next_plan:
+        assert skill.status == Status.SUCCESS and lines == [pytest.approx(0.10), pytest.approx(0.06)]
+    else:
+        assert skill.status == Status.FAILURE and Blackboard.get("/error").code is ErrorCode.COLLISION and len(lines) == 1

@@ -123,6 +123,20 @@ def release(toolbox: Toolbox, width_m: float | None = None, settle_s: float = RE
     )
 
 
+def lift_off(toolbox: Toolbox, up_m: float, *, held: HeldObject, until_fraction: float = 0.5) -> MotionSequence:
+    """A straight line of the tool up_m straight up, carrying `held`, which may touch the table and every
+    fixture of the known scene over the first `until_fraction` of it: out of a contact the carry ran into."""
+
+    def up():
+        X_WT_goal = tool_pose_now(toolbox)
+        X_WT_goal[2, 3] += up_m
+        bodies = ("table", *toolbox.robot.scene.fixtures)
+        touch = tuple(Allowance(name, (ATTACHED,), until_fraction=until_fraction) for name in bodies)
+        return line_motion(toolbox, X_WT_goal, "lift off", attached=held.attached(), allowances=touch)
+
+    return MotionSequence("lift_off", (("lift off", up),))
+
+
 def retreat(toolbox: Toolbox, direction_W: np.ndarray, distance_m: float, *, body: str = "object") -> MotionSequence:
     """A straight line of the tool distance_m along direction_W; the hand may brush the released `body`."""
 

@@ -6,10 +6,14 @@
 The stages (named as in failure reasons): ``open`` to grasp.opening_m; ``pregrasp``, a
 collision-free motion to the pregrasp pose (fingers open, the object an obstacle); ``approach``,
 the straight line to the grasp, the fingers allowed near the object only over the last
-`touch_from_fraction` of it; ``close`` with the toolbox's grip force; ``lift`` straight up (each of
+`touch_from_fraction` of it; ``close`` with the toolbox's grip force; ``closed``: the grasp check
+(finger opening and force) before anything is lifted, FAILED with GRASP_FAILED when the hand did not
+close on something (the fingers stopped where they started, or closed on nothing): what the hand
+cannot tell it holds it does not lift, so it opens where the object stands (mug_on_shelf keypoint_swap
+seed 1: a mug pinched across its body at the stroke's end read "fingers still open" after the lift,
+was let go 10 cm up and wedged in the open fingers); ``lift`` straight up (each of
 `lift_fallback_fractions` of the height in turn where the arm cannot follow the full line); and
-``verify``: the grasp check (finger opening and contacts), FAILED with GRASP_FAILED when the
-object is not held.
+``verify``: the grasp check again, GRASP_FAILED when the object did not come along.
 """
 
 from __future__ import annotations
@@ -83,6 +87,7 @@ def pick(
             ("pregrasp", to_pregrasp),
             ("approach", approach),
             ("close", lambda: close_gripper(toolbox)),
+            ("closed", lambda: check_held(toolbox, ErrorCode.GRASP_FAILED)),
             ("lift", lift),
             ("verify", lambda: check_held(toolbox, ErrorCode.GRASP_FAILED)),
         ),

@@ -18,8 +18,9 @@ class Perceive(Skill):
     """Capture a view, segment the object and detect its keypoints with confidence.
 
     The object is searched for near the start area (``layout.object_start``, `expected_height_m`
-    above the table). The first view of a perception round (the tree forgets ``object_points``
-    when a pick attempt starts) writes its segmented points to ``object_points``, the cloud the
+    above the table), and where a view shows nothing there, over the whole table: a failed grasp
+    may have pushed the object away. The first view of a perception round (the tree forgets
+    ``object_points`` when a pick attempt starts) writes its segmented points to ``object_points``, the cloud the
     grasp planner works on, and puts the object into the planning scene there (its hull, standing
     on the table: kpam_bt.manipulation.scene.see_object); later views add keypoint evidence only. (Merging the clouds of the
     oblique recovery views misled the grasp planner: on mug_on_shelf seeds 0 and 3 the fingers
@@ -61,7 +62,9 @@ class Perceive(Skill):
         from kpam_bt.skills.perception_stage import record_look
 
         try:
-            view = self.perception.look(self.robot, self.config.camera, self.expected_W, self.task.scene.fixtures)
+            view = self.perception.look(
+                self.robot, self.config.camera, self.expected_W, self.task.scene.fixtures, or_anywhere=True
+            )
         except ObjectNotFoundError as error:
             return self.fail(ErrorCode.NO_OBJECT, str(error))
         self.views += 1

@@ -217,13 +217,25 @@ class Perception:
             make_detector(detector, resources, skill, resources.extras.get("seed", 0)),
         )
 
-    def look(self, robot: Any, camera: str, expected_W: np.ndarray, fixtures: Sequence[str]) -> Look:
+    def look(
+        self, robot: Any, camera: str, expected_W: np.ndarray, fixtures: Sequence[str], *, or_anywhere: bool = False
+    ) -> Look:
         """Capture `camera` of the robot interface, segment the object near `expected_W` (robot removed), detect its keypoints.
 
-        Raises `kpam_bt.perception.segmentation.ObjectNotFoundError` when the view misses the object.
+        With `or_anywhere`, a view with no object near `expected_W` is searched again over the whole
+        table (an object a failed grasp pushed away). Raises
+        `kpam_bt.perception.segmentation.ObjectNotFoundError` when the view misses the object.
         """
+        from kpam_bt.perception.segmentation import ObjectNotFoundError
+
         observation = robot.capture(camera)
-        segmentation = self.segmenter.segment(observation, expected_W, robot.scene.layout, fixtures, robot.link_boxes())
+        boxes = robot.link_boxes()
+        try:
+            segmentation = self.segmenter.segment(observation, expected_W, robot.scene.layout, fixtures, boxes)
+        except ObjectNotFoundError:
+            if not or_anywhere:
+                raise
+            segmentation = self.segmenter.segment(observation, None, robot.scene.layout, fixtures, boxes)
         keypoints = self.detector.detect(observation, segmentation.mask)
         diagnostics = getattr(self.detector, "last_diagnostics", None)
         return Look(observation, segmentation.mask, segmentation.points_W, keypoints, diagnostics)

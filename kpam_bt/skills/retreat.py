@@ -106,10 +106,13 @@ class Retreat(MotionSkill):
 
     def retry(self, failure: Any) -> Any:
         # UNREACHABLE is a line that could not be planned (nothing moved in that stage): the next plan
-        # starts from wherever the lines before it left the hand.
-        if failure.code is not ErrorCode.UNREACHABLE:
-            return None
-        return self._next_motion()
+        # starts from wherever the lines before it left the hand. A plan whose first line the path check
+        # finds colliding (COLLISION before anything moved, mug_on_shelf keypoint_swap seed 8: the elbow
+        # near the table) gives way to the next plan too.
+        unplanned = failure.code is ErrorCode.COLLISION and self.motion.steps_taken == 0
+        if failure.code is ErrorCode.UNREACHABLE or unplanned:
+            return self._next_motion()
+        return None
 
     def done(self) -> Any:
         from py_trees.common import Status
