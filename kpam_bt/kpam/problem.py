@@ -227,8 +227,8 @@ def keypoint_matrix(problem: KpamProblem, keypoints_W: Mapping[str, Any]) -> np.
     """The (M, 3) world positions of the problem's keypoints, in its order; checks every one."""
     try:
         P = np.array([keypoints_W[name] for name in problem.keypoints], dtype=float)
-        # a sum is finite when every entry is (else one entry is not, or the entries are near 1e308)
-        ok = P.shape == (len(problem.keypoints), 3) and (math.isfinite(P.sum()) or bool(np.isfinite(P).all()))
+        # a sum of squares is finite when every entry is (else one is not, or one is above 1e154)
+        ok = P.shape == (len(problem.keypoints), 3) and (math.isfinite(np.vdot(P, P)) or bool(np.isfinite(P).all()))
     except (KeyError, ValueError, TypeError):
         ok = False
     if ok:

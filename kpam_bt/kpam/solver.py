@@ -504,10 +504,12 @@ def _best_guess(problem: KpamProblem, model: _Model) -> np.ndarray:
         cost_rows = coefficients[:, b.cost_values]
         cost_form = cost_rows.dot(cost_rows.T)
         merits = _ROLL_PRODUCTS.dot(cost_form.ravel())
-        if b.Q:
-            merits += np.abs(_ROLL_BASIS.T.dot(coefficients[:, b.eq_values])).dot(b.ones[: b.Q])
-        if b.I:
-            merits += np.maximum(_ROLL_BASIS.T.dot(coefficients[:, b.ineq_values]), 0.0).dot(b.ones[: b.I])
+        if b.Q or b.I:
+            values = _ROLL_BASIS.T.dot(coefficients[:, b.constraint_values])  # (angles, g then linear h)
+            if b.Q:
+                merits += np.abs(values[:, : b.Q]).dot(b.ones[: b.Q])
+            if b.I:
+                merits += np.maximum(values[:, b.Q:], 0.0).dot(b.ones[: b.I])
     merit_list = merits.tolist()
     at = min(merit_list)
     best = merit_list.index(at)
@@ -666,7 +668,7 @@ def _kkt_guess(H: np.ndarray, grad: np.ndarray, Jg: np.ndarray, g: np.ndarray, J
             if rows is None:
                 rows = np.concatenate([Jg, Jh, _BOX_ROWS])
                 bounds = [-v for v in h.tolist()] + box_list + box_list
-            A = rows[list(range(n_eq)) + [n_eq + i for i in working]]
+            A = rows.take(list(range(n_eq)) + [n_eq + i for i in working], axis=0)  # take: a third of rows[list]
             rhs = np.array(fixed + [bounds[i] for i in working])
         else:
             A, rhs = Jg, np.array(fixed)
