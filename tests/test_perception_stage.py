@@ -218,9 +218,12 @@ def _geometric_segment(observation, category, expected_W=None, layout=None, fixt
     return segment_object(observation, expected_W, layout=layout, fixtures=fixtures, robot_parts=robot_parts)
 
 
-@pytest.mark.parametrize("or_anywhere", [True, False])
-def test_a_look_that_misses_the_expected_place_searches_the_whole_table_when_asked(or_anywhere):
-    """A failed grasp may push the object away: Perceive's look searches the same image over the whole table."""
+@pytest.mark.parametrize(("anywhere_lowest_m", "lowest_m", "found"), [(0.03, 0.01, True), (0.03, 0.33, False), (None, 0.01, False)])
+def test_a_look_that_misses_the_expected_place_searches_the_whole_table_for_an_object_standing_on_it(
+    anywhere_lowest_m, lowest_m, found
+):
+    """A failed grasp may push the object away: Perceive's look searches the same image over the whole table, for
+    something standing on it (not an occluder floating near the lens, mug_on_shelf occlusion seed 9)."""
     from kpam_bt.perception.segmentation import ObjectNotFoundError
     from kpam_bt.skills.perception_stage import Perception
 
@@ -233,7 +236,8 @@ def test_a_look_that_misses_the_expected_place_searches_the_whole_table_when_ask
             asked.append(None if expected_W is None else tuple(expected_W))
             if expected_W is not None:
                 raise ObjectNotFoundError("no mug within 0.2 m")
-            return SimpleNamespace(mask=np.ones((2, 2), bool), points_W=np.zeros((4, 3)))
+            points_W = np.array([[0.5, 0.3, lowest_m], [0.5, 0.3, lowest_m + 0.1]])
+            return SimpleNamespace(mask=np.ones((2, 2), bool), points_W=points_W)
 
     class Detector:
         source = "scripted"
@@ -247,13 +251,12 @@ def test_a_look_that_misses_the_expected_place_searches_the_whole_table_when_ask
         scene=SimpleNamespace(layout=None),
         link_boxes=lambda: [],
     )
-    perception = Perception(Segmenter(), Detector())
+    look = Perception(Segmenter(), Detector()).look
     expected_W = np.array([0.5, 0.05, 0.05])
-    if or_anywhere:
-        view = perception.look(robot, "wrist", expected_W, (), or_anywhere=True)
-        assert view.keypoints == "keypoints" and asked == [(0.5, 0.05, 0.05), None]
+    if found:
+        assert look(robot, "wrist", expected_W, (), anywhere_lowest_m=anywhere_lowest_m).keypoints == "keypoints"
     else:
-        with pytest.raises(ObjectNotFoundError):
-            perception.look(robot, "wrist", expected_W, ())
-        assert asked == [(0.5, 0.05, 0.05)]
+        with pytest.raises(ObjectNotFoundError, match="no mug within 0.2 m"):
+            look(robot, "wrist", expected_W, (), anywhere_lowest_m=anywhere_lowest_m)
+    assert asked == [(0.5, 0.05, 0.05)] + ([] if anywhere_lowest_m is None else [None])
     assert captures == ["wrist"]  # one image, searched twice

@@ -18,8 +18,9 @@ class Perceive(Skill):
     """Capture a view, segment the object and detect its keypoints with confidence.
 
     The object is searched for near the start area (``layout.object_start``, `expected_height_m`
-    above the table), and where a view shows nothing there, over the whole table: a failed grasp
-    may have pushed the object away. The first view of a perception round (the tree forgets
+    above the table), and where a view shows nothing there, over the whole table for an object
+    standing on it (its lowest point at most `anywhere_lowest_m` up; an occluder near the lens floats
+    over the table): a failed grasp may have pushed the object away. The first view of a perception round (the tree forgets
     ``object_points`` when a pick attempt starts) writes its segmented points to ``object_points``, the cloud the
     grasp planner works on, and puts the object into the planning scene there (its hull, standing
     on the table: kpam_bt.manipulation.scene.see_object); later views add keypoint evidence only. (Merging the clouds of the
@@ -34,6 +35,7 @@ class Perceive(Skill):
         segmenter: str = "stage"  # 'stage' (the run's perception stage's), or learned | geometric (the fallback)
         detector: str = "stage"  # 'stage' (the run's perception stage's), or network | oracle (reads ground truth)
         expected_height_m: float = 0.05  # the object's expected centroid height above the start area
+        anywhere_lowest_m: float = 0.03  # [m] an object found away from the start area has its lowest point this low
 
     OUTPUT_PORTS = {
         keys.KEYPOINTS_VIEW: PortInformation(
@@ -63,7 +65,8 @@ class Perceive(Skill):
 
         try:
             view = self.perception.look(
-                self.robot, self.config.camera, self.expected_W, self.task.scene.fixtures, or_anywhere=True
+                self.robot, self.config.camera, self.expected_W, self.task.scene.fixtures,
+                anywhere_lowest_m=self.config.anywhere_lowest_m,
             )
         except ObjectNotFoundError as error:
             return self.fail(ErrorCode.NO_OBJECT, str(error))

@@ -218,13 +218,21 @@ class Perception:
         )
 
     def look(
-        self, robot: Any, camera: str, expected_W: np.ndarray, fixtures: Sequence[str], *, or_anywhere: bool = False
+        self,
+        robot: Any,
+        camera: str,
+        expected_W: np.ndarray,
+        fixtures: Sequence[str],
+        *,
+        anywhere_lowest_m: float | None = None,
     ) -> Look:
         """Capture `camera` of the robot interface, segment the object near `expected_W` (robot removed), detect its keypoints.
 
-        With `or_anywhere`, a view with no object near `expected_W` is searched again over the whole
-        table (an object a failed grasp pushed away). Raises
-        `kpam_bt.perception.segmentation.ObjectNotFoundError` when the view misses the object.
+        With `anywhere_lowest_m`, a view with no object near `expected_W` is searched again over the
+        whole table (an object a failed grasp pushed away), for an object standing on it: its lowest
+        point at most `anywhere_lowest_m` [m] above the table top (z = 0), not something floating
+        over it (an occluder near the lens). Raises `kpam_bt.perception.segmentation.ObjectNotFoundError`
+        when the view misses the object.
         """
         from kpam_bt.perception.segmentation import ObjectNotFoundError
 
@@ -232,10 +240,16 @@ class Perception:
         boxes = robot.link_boxes()
         try:
             segmentation = self.segmenter.segment(observation, expected_W, robot.scene.layout, fixtures, boxes)
-        except ObjectNotFoundError:
-            if not or_anywhere:
+        except ObjectNotFoundError as near:
+            if anywhere_lowest_m is None:
                 raise
             segmentation = self.segmenter.segment(observation, None, robot.scene.layout, fixtures, boxes)
+            lowest_m = float(segmentation.points_W[:, 2].min())
+            if lowest_m > anywhere_lowest_m:
+                raise ObjectNotFoundError(
+                    f"{near}; elsewhere over the table nothing stands on it (the most visible cluster's lowest point "
+                    f"is {1000 * lowest_m:.0f} mm up, over {1000 * anywhere_lowest_m:.0f} mm)"
+                ) from near
         keypoints = self.detector.detect(observation, segmentation.mask)
         diagnostics = getattr(self.detector, "last_diagnostics", None)
         return Look(observation, segmentation.mask, segmentation.points_W, keypoints, diagnostics)
