@@ -358,3 +358,14 @@ def test_a_progress_bar_instead_of_lines_on_a_terminal(tmp_path, scripted, capsy
     ran = []
     run_campaign(TASK, trials=2, perception=["oracle"], out_dir=tmp_path, progress=True, on_result=ran.append)
     assert "2/2" in capsys.readouterr().err and len(ran) == 2
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="glibc's malloc_trim")
+def test_a_worker_hands_the_heaps_free_pages_back_after_a_trial():
+    blocks = [b"x" * 65536 for _ in range(1024)]  # 64 MiB of heap chunks (below the mmap threshold), touched
+    kept = blocks[::16]  # what a trial leaves behind: scattered, so the freed chunks cannot shrink the heap's top
+    del blocks
+    freed_mb = campaign.resident_memory_mb()
+    campaign.return_free_heap()
+    assert campaign.resident_memory_mb() < freed_mb - 32.0
+    assert len(kept) == 64

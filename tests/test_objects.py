@@ -240,3 +240,24 @@ def test_loader_decomposes_a_user_mesh_without_collision_and_caches_it(tmp_path)
     assert second.collision_paths == first.collision_paths and second.collision_paths[0].stat().st_mtime_ns == stamp
     # a solid box of 0.3 kg: I_xx = m (b^2 + c^2) / 12
     assert np.sort(first.inertia_diag_kgm2)[0] == pytest.approx(0.3 * (0.06**2 + 0.06**2) / 12, rel=1e-3)
+
+
+def test_pybullets_file_cache_is_emptied_before_an_object_beyond_the_limit_and_meshes_still_load(tmp_path, monkeypatch):
+    import pybullet as p
+
+    from kpam_bt.world.objects import spawn
+
+    parsed = spawn.ParsedMeshes(limit=2)
+    monkeypatch.setattr(spawn, "PARSED_MESHES", parsed)
+    assets = [load_asset(mug.generate("test", index, tmp_path)) for index in range(3)]
+    client = p.connect(p.DIRECT)
+    try:
+        seen = []
+        for index, asset in enumerate(assets + assets[2:]):
+            body = spawn_object(client, asset, make_X(p=[index, 0.0, 0.0]))
+            assert p.getVisualShapeData(body, physicsClientId=client)[0][4].decode() == str(asset.visual_path)
+            seen.append(set(parsed.paths))
+    finally:
+        p.disconnect(client)
+    first, second, third = (str(asset.visual_path) for asset in assets)
+    assert seen == [{first}, {first, second}, {third}, {third}]  # emptied before the third object, not for a known one

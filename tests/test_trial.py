@@ -234,3 +234,19 @@ def test_the_network_is_unsure_of_a_hidden_handle_and_the_viewpoint_recovery_fir
     assert fired and fired[0] == ("next viewpoint", "LOW_CONFIDENCE")
     assert "handle_center" in result.recoveries[0]["message"]
     assert result.success, (result.failure_reason, result.recoveries)
+
+
+def test_a_trials_tree_leaves_no_blackboard_client_behind_and_keeps_what_it_wrote():
+    from py_trees.blackboard import Blackboard
+
+    from kpam_bt.eval.trial import release_blackboard_clients
+    from kpam_bt.task import load_task
+
+    task = load_task("mug_on_shelf")
+    root = registry.load("tree", task.tree)(task)
+    assert Blackboard.clients
+    writer = next(client for node in root.iterate() for client in node.blackboards if client.write)
+    key = next(iter(writer.write))
+    Blackboard.set(key, "written")
+    release_blackboard_clients(root)
+    assert not Blackboard.clients and Blackboard.get(key) == "written"

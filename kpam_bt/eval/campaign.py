@@ -58,6 +58,7 @@ A resumed campaign records the trials that should have a recording and have none
 
 from __future__ import annotations
 
+import ctypes
 import faulthandler
 import json
 import math
@@ -160,9 +161,20 @@ def resident_memory_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def return_free_heap() -> None:
+    """Hand the C heap's free pages back to the system (glibc's ``malloc_trim``; nothing where there is none).
+
+    A trial's temporaries (images, point clouds, network activations) leave ~120 MiB of the heap freed but
+    resident between trials; handed back, a worker's resident memory is what it holds (issue 11 §4)."""
+    trim = getattr(ctypes.CDLL(None), "malloc_trim", None) if sys.platform == "linux" else None
+    if trim is not None:
+        trim(0)
+
+
 def _run(spec: TrialSpec) -> dict[str, Any]:
     """Run one trial in this worker process; its JSON gains ``worker``: ``{"pid", "trial", "rss_mb"}`` (the how-manyth
-    trial of this process, from 1, and its resident memory after the trial), which the soak reads for leaks."""
+    trial of this process, from 1, and its resident memory after the trial, once the heap's free pages are handed
+    back: `return_free_heap`), which the soak reads for leaks."""
     from kpam_bt.eval.trial import run_trial
 
     global _TRIALS_IN_THIS_PROCESS
@@ -171,6 +183,7 @@ def _run(spec: TrialSpec) -> dict[str, Any]:
         object_pose=spec.object_pose, tree_options=spec.tree_options, rerun_path=spec.rerun_path, fault=spec.fault,
     ).as_dict()
     _TRIALS_IN_THIS_PROCESS += 1
+    return_free_heap()
     result["worker"] = {"pid": os.getpid(), "trial": _TRIALS_IN_THIS_PROCESS, "rss_mb": round(resident_memory_mb(), 1)}
     return result
 

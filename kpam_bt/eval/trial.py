@@ -281,6 +281,15 @@ class _TickRecorder:
         self.recorder.set_time(tick=snapshot.tick + 1, sim_time_s=self.cell.sim_time_s)
 
 
+def release_blackboard_clients(root: Any) -> None:
+    """Unregister the blackboard client of every node of `root`, keeping the values written: py_trees keeps
+    each client (in ``Blackboard.clients`` and its keys' metadata) for the life of the process, ~7 KiB per
+    tree built, which a worker running hundreds of trials would otherwise accumulate."""
+    for node in root.iterate():
+        for client in node.blackboards:
+            client.unregister(clear=False)
+
+
 def run_trial(
     task_name_or_path: str | Path,
     seed: int,
@@ -330,6 +339,7 @@ def run_trial(
     tree_name = tree or task.tree
     root = registry.load("tree", tree_name)(task, **dict(tree_options or {}))
     with ExitStack() as stack:
+        stack.callback(release_blackboard_clients, root)
         scratch = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="kpam_bt_trial_")))
         asset = trial_asset(task, seed, object_dir, scratch)
         if stage.uses_networks:

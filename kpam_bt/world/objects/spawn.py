@@ -6,6 +6,12 @@ Every convex piece is kept: the asset's piece files are merged into one multi-ob
 (``createCollisionShapeArray`` would silently keep only 16). Mass and inertia are the asset's:
 the inertial frame I (centre of mass, principal axes) is given to pybullet explicitly.
 
+pybullet keeps every visual OBJ it parses, for the life of the process and keyed by path (its file
+cache, which the robot's and fixtures' meshes load from on every cell build); it can only be emptied
+whole. Each new object's mesh stays there (~40 KiB), so a worker that runs hundreds of objects grows
+(issue 11 §4): `spawn_object` empties the cache before the visual mesh of an object beyond
+`PARSED_MESH_LIMIT` is parsed.
+
 pybullet reports a base's pose as its inertial frame: X_WO = X_WI * inv(X_OI).
 """
 
@@ -24,6 +30,33 @@ from kpam_bt.world.objects.pieces import obj_text, read_obj_pieces
 LATERAL_FRICTION = 0.9
 SPINNING_FRICTION = 0.003  # [m]: resists spinning about the contact normal
 ROLLING_FRICTION = 0.0002  # [m]: resists rolling
+PARSED_MESH_LIMIT = 16
+"""How many objects' visual meshes pybullet's file cache may hold before it is emptied (the robot's then
+parse again, once, at the next cell build)."""
+
+
+class ParsedMeshes:
+    """The object visual meshes pybullet's process-wide file cache has parsed since it was last emptied."""
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self.paths: set[str] = set()
+
+    def admit(self, client: int, path: str) -> None:
+        """Note that `path` is about to be parsed on `client`; first empty the cache if it holds `limit` others
+        (switching file caching off empties it; it is switched straight back on)."""
+        import pybullet as p
+
+        if path in self.paths:
+            return
+        if len(self.paths) >= self.limit:
+            p.setPhysicsEngineParameter(enableFileCaching=0, physicsClientId=client)
+            p.setPhysicsEngineParameter(enableFileCaching=1, physicsClientId=client)
+            self.paths.clear()
+        self.paths.add(path)
+
+
+PARSED_MESHES = ParsedMeshes(PARSED_MESH_LIMIT)
 
 
 def combined_collision_file(asset: ObjectAsset) -> Path:
@@ -43,6 +76,7 @@ def spawn_object(client: int, asset: ObjectAsset, X_WO: np.ndarray) -> int:
     import pybullet as p
 
     collision = p.createCollisionShape(p.GEOM_MESH, fileName=str(combined_collision_file(asset)), physicsClientId=client)
+    PARSED_MESHES.admit(client, str(asset.visual_path))
     visual = p.createVisualShape(p.GEOM_MESH, fileName=str(asset.visual_path), rgbaColor=list(asset.color), physicsClientId=client)
     if collision < 0 or visual < 0:
         raise RuntimeError(f"pybullet could not create shapes for {asset.directory}")
