@@ -1,7 +1,7 @@
 """Rigid transforms as 4x4 numpy arrays, named in monogram notation (X_WG: frame G in world W).
 
 Every module exchanges poses as 4x4 float arrays; this module is the one place that converts
-between them and pybullet's (position, xyzw quaternion) pairs. Rotation maths is SciPy's.
+between them and pybullet's (position, xyzw quaternion) pairs. Rotation maths is SciPy's, but for the per-step quaternion conversion (closed form).
 """
 
 from __future__ import annotations
@@ -36,8 +36,19 @@ def transform_points(X_AB: np.ndarray, p_B: np.ndarray) -> np.ndarray:
 
 
 def from_pos_quat(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
-    """A 4x4 transform from pybullet's position and (x, y, z, w) quaternion."""
-    return make_X(Rotation.from_quat(quat_xyzw).as_matrix(), position)
+    """A 4x4 transform from pybullet's position and (x, y, z, w) quaternion (normalised first).
+
+    Closed form on Python floats: called every physics step (the fall watch, object poses), where
+    SciPy's Rotation cost about 50 us a call."""
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    s = 2.0 / (x * x + y * y + z * z + w * w)
+    px, py, pz = (float(v) for v in position)
+    return np.array([
+        [1.0 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w), px],
+        [s * (x * y + z * w), 1.0 - s * (x * x + z * z), s * (y * z - x * w), py],
+        [s * (x * z - y * w), s * (y * z + x * w), 1.0 - s * (x * x + y * y), pz],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
 
 
 def to_pos_quat(X: np.ndarray) -> tuple[list[float], list[float]]:
