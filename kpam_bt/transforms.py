@@ -1,7 +1,8 @@
 """Rigid transforms as 4x4 numpy arrays, named in monogram notation (X_WG: frame G in world W).
 
 Every module exchanges poses as 4x4 float arrays; this module is the one place that converts
-between them and pybullet's (position, xyzw quaternion) pairs. Rotation maths is SciPy's, but for the per-step quaternion conversion (closed form).
+between them and pybullet's (position, xyzw quaternion) pairs. Rotation maths is SciPy's, but
+for the quaternion to matrix conversion every physics step needs (closed form).
 """
 
 from __future__ import annotations
