@@ -361,11 +361,16 @@ def test_a_progress_bar_instead_of_lines_on_a_terminal(tmp_path, scripted, capsy
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="glibc's malloc_trim")
-def test_a_worker_hands_the_heaps_free_pages_back_after_a_trial():
+def test_a_worker_frees_a_trials_cyclic_garbage_and_hands_the_heaps_free_pages_back():
+    import gc
+
+    gc.collect()
+    cycle = [b"y" * (32 << 20)]  # 32 MiB held by a reference cycle: only a collection frees it
+    cycle.append(cycle)
     blocks = [b"x" * 65536 for _ in range(1024)]  # 64 MiB of heap chunks (below the mmap threshold), touched
     kept = blocks[::16]  # what a trial leaves behind: scattered, so the freed chunks cannot shrink the heap's top
-    del blocks
-    freed_mb = campaign.resident_memory_mb()
-    campaign.return_free_heap()
-    assert campaign.resident_memory_mb() < freed_mb - 32.0
+    del blocks, cycle
+    left_mb = campaign.resident_memory_mb()
+    campaign.release_trial_memory()
+    assert campaign.resident_memory_mb() < left_mb - 64.0
     assert len(kept) == 64

@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import ctypes
 import faulthandler
+import gc
 import json
 import math
 import os
@@ -161,11 +162,15 @@ def resident_memory_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def return_free_heap() -> None:
-    """Hand the C heap's free pages back to the system (glibc's ``malloc_trim``; nothing where there is none).
+def release_trial_memory() -> None:
+    """Free what a finished trial left: its cyclic garbage, then the C heap's free pages (glibc's ``malloc_trim``;
+    nothing where there is none).
 
-    A trial's temporaries (images, point clouds, network activations) leave ~120 MiB of the heap freed but
-    resident between trials; handed back, a worker's resident memory is what it holds (issue 11 §4)."""
+    A trial leaves ~2000 objects in reference cycles, old enough to wait in the oldest generation for a full
+    collection, which comes only every few dozen trials; its temporaries (images, point clouds, network
+    activations) leave ~120 MiB of the heap freed but resident. Released, a worker's resident memory is what it
+    holds (issue 11 §4); the collection costs ~0.15 s a trial."""
+    gc.collect()
     trim = getattr(ctypes.CDLL(None), "malloc_trim", None) if sys.platform == "linux" else None
     if trim is not None:
         trim(0)
@@ -173,8 +178,8 @@ def return_free_heap() -> None:
 
 def _run(spec: TrialSpec) -> dict[str, Any]:
     """Run one trial in this worker process; its JSON gains ``worker``: ``{"pid", "trial", "rss_mb"}`` (the how-manyth
-    trial of this process, from 1, and its resident memory after the trial, once the heap's free pages are handed
-    back: `return_free_heap`), which the soak reads for leaks."""
+    trial of this process, from 1, and its resident memory after the trial, once its garbage is collected and the heap's
+    free pages handed back: `release_trial_memory`), which the soak reads for leaks."""
     from kpam_bt.eval.trial import run_trial
 
     global _TRIALS_IN_THIS_PROCESS
@@ -183,7 +188,7 @@ def _run(spec: TrialSpec) -> dict[str, Any]:
         object_pose=spec.object_pose, tree_options=spec.tree_options, rerun_path=spec.rerun_path, fault=spec.fault,
     ).as_dict()
     _TRIALS_IN_THIS_PROCESS += 1
-    return_free_heap()
+    release_trial_memory()
     result["worker"] = {"pid": os.getpid(), "trial": _TRIALS_IN_THIS_PROCESS, "rss_mb": round(resident_memory_mb(), 1)}
     return result
 
