@@ -84,7 +84,9 @@ def interrupted_trial(spec):
 
 
 def slow_trial(spec):
-    time.sleep(1.0)
+    # Long enough that the 4 trials left after the Ctrl-C tests' signal (2 rounds of 2 workers) outlast a poller
+    # the loaded CI cores do not schedule for seconds: at 1 s they once all finished first (exit 0, not 130).
+    time.sleep(3.0)
     return scripted_trial(spec)
 
 
