@@ -77,11 +77,11 @@ def test_close_on_a_box_detects_the_grasp_from_width_and_force(cell, force_N):
     robot = SimRobot(cell)
     gripper = Gripper(robot)
     assert gripper.width_m() == pytest.approx(0.08, abs=1e-4)
-    assert not gripper.grasp_check().held  # open
+    assert not gripper.grasp_check().held and not gripper.grasp_check().closed_apart  # open
     gripper.close(force_N)
     assert _finish(gripper).state is ExecutionState.DONE
     check = gripper.grasp_check()
-    assert check.held, check.reason
+    assert check.held and check.closed_apart, check.reason
     assert check.width_m == pytest.approx(2 * BOX_HALF_EXTENTS_M[1], abs=0.003)
     assert check.force_N == pytest.approx(force_N, rel=0.05)
     for finger in FINGER_JOINTS:  # measured in the simulator: each pad squeezes the box with that force
@@ -95,7 +95,7 @@ def test_close_on_nothing_reports_no_grasp(cell):
     gripper.close()
     assert _finish(gripper).state is ExecutionState.DONE
     check = gripper.grasp_check()
-    assert not check.held
+    assert not check.held and not check.closed_apart
     assert check.width_m < 0.002 and check.force_N < 1.0  # closed, pushing on nothing
     assert "closed" in check.reason
     # The pads pressing on each other are the hand's own business: the arm senses no collision.

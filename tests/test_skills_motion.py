@@ -259,3 +259,60 @@ def test_a_retreat_whose_first_line_collides_before_moving_tries_the_next_line(m
         assert skill.status == Status.SUCCESS and lines == [pytest.approx(0.10), pytest.approx(0.06)]
     else:
         assert skill.status == Status.FAILURE and Blackboard.get("/error").code is ErrorCode.COLLISION and len(lines) == 1
+
+
+class Reading:
+    """A gripper whose grasp check reads as given."""
+
+    def __init__(self, *readings):
+        self.readings = list(readings)
+
+    def grasp_check(self):
+        from types import SimpleNamespace
+
+        held, apart = self.readings.pop(0) if len(self.readings) > 1 else self.readings[0]
+        return SimpleNamespace(held=held, closed_apart=apart, reason=None if held else "fingers still open (76.0 mm)")
+
+
+@pytest.mark.parametrize(
+    ("readings", "lift_off", "outcome", "stages"),
+    [
+        # a pinch near the full stroke reads as open, but the fingers were told to close and stopped apart: set down
+        ([(False, True)], Countdown(10), Status.SUCCESS, ["lift off", "back over the table", "down"]),
+        # fingers closed on nothing: nothing to set down
+        ([(False, False)], Countdown(10), Status.SUCCESS, []),
+        # still closing at the start, closed on nothing during the lift off (knock_off): nothing left to set down
+        ([(False, True), (False, False)], Countdown(3, ErrorCode.GRASP_LOST), Status.SUCCESS, ["lift off"]),
+        # read as lost with the fingers still apart: fail with the hand closed rather than open it up there
+        ([(False, True)], Countdown(3, ErrorCode.GRASP_LOST), Status.FAILURE, ["lift off"]),
+    ],
+)
+def test_set_down_sets_down_what_fingers_stopped_apart_may_hold_and_nothing_once_they_closed_on_nothing(
+    monkeypatch, readings, lift_off, outcome, stages
+):
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    import kpam_bt.manipulation.carry as carry
+    from kpam_bt.skills.grasp import ExecutedGrasp
+    from kpam_bt.skills.set_down import SetDown
+
+    started = []
+
+    def stage(name, motion):
+        def factory(*args, **kwargs):
+            started.append(name)
+            return motion
+
+        return factory
+
+    monkeypatch.setattr(carry, "lift_off", stage("lift off", lift_off))
+    monkeypatch.setattr(carry, "move_tool_to", stage("back over the table", Countdown(10)))
+    monkeypatch.setattr(carry, "place_along", stage("down", Countdown(10)))
+    Blackboard.set("/grasp", ExecutedGrasp(candidate=None, index=0, X_WT_grasp=np.eye(4), held=SimpleNamespace()))
+    skill = SetDown(config=SetDown.Config(steps_per_tick=1000))
+    skill.setup(resources=Resources(robot=Robot(), extras={"toolbox": SimpleNamespace(gripper=Reading(*readings))}))
+    skill.tick_once()
+    assert skill.status == outcome
+    assert started == stages

@@ -52,6 +52,9 @@ class GraspCheck:
     width_m: float  # the opening now
     force_N: float  # each finger's push now
     reason: str | None = None  # why not held
+    closed_apart: bool = False
+    """Told to close, the fingers stopped short of closed: something may be between them even where the
+    check does not read it as held (a pinch within `blocked_margin_m` of the opening reads as an open hand)."""
 
 
 class Gripper:
@@ -126,7 +129,8 @@ class Gripper:
             reason = f"the fingers push with {force:.1f} N, under {fraction:.0%} of {self._closing_force_N:.0f} N: nothing to press on"
         else:
             reason = None
-        return GraspCheck(reason is None, width, force, reason)
+        closed_apart = self._closing_force_N is not None and width > self.config.closed_width_m
+        return GraspCheck(reason is None, width, force, reason, closed_apart)
 
     def _command(self, width_m: float, force_N: float, closing: bool) -> None:
         self.robot.command_gripper(width_m, force_N)

@@ -27,7 +27,11 @@ class SetDown(MotionSkill):
     `ExecutedGrasp.X_WT_grasp`) and down the straight line to `clearance_m` over it, the object allowed to
     touch the table: the reverse of the lift. The line down ends in contact: an arm that stops short of
     its end, held up by the object on the table (it does not settle at the goal: TIMEOUT), has set it
-    down. With nothing in the hand (a grasp that failed, an object that was lost) it succeeds at once. A
+    down. Fingers told to close that stopped apart are set down too, whatever the check reads: a pinch
+    near the full stroke reads as an open hand (mug_on_shelf keypoint_swap seed 8: a mug pinched across
+    its body at 76 mm was read as lost in the carry, and opening dropped it from 25 cm). With nothing in
+    the hand (a grasp that failed, fingers closed on nothing) it succeeds at once, and so it does where the
+    fingers close on nothing during the set-down (they were still closing after the object left them). A
     set-down that cannot be planned or carried out otherwise fails, and the hand stays closed on the
     object (safe: nothing is dropped).
     """
@@ -51,7 +55,7 @@ class SetDown(MotionSkill):
         except NoDataAvailable:
             grasp = None
         check = self.toolbox.gripper.grasp_check()
-        if grasp is None or not check.held:
+        if grasp is None or not (check.held or check.closed_apart):
             self.feedback_message = "nothing in the hand" + ("" if check.held else f" ({check.reason})")
             return Status.SUCCESS
         self.grasp = grasp
@@ -81,6 +85,10 @@ class SetDown(MotionSkill):
             return self._set_down(lift_off=False)
         if stage == "down" and failure.code is ErrorCode.TIMEOUT:
             return self.done()
+        if failure.code is ErrorCode.GRASP_LOST and not self.toolbox.gripper.grasp_check().closed_apart:
+            # fingers that were still closing after the object left them (knock_off) have closed on nothing
+            self.feedback_message = "the fingers closed on nothing: nothing left to set down"
+            return Status.SUCCESS
         return None
 
     def done(self) -> Status:
