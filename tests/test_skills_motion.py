@@ -205,6 +205,11 @@ class Holding:
 def test_set_down_lifts_off_what_it_struck_first_and_counts_a_line_down_stopped_short_as_set_down(
     monkeypatch, lift_off, down, outcome, stages
 ):
+    assert set_down(monkeypatch, Holding(), lift_off, down) == (outcome, stages)
+
+
+def set_down(monkeypatch, gripper, lift_off, down):
+    """Tick a SetDown whose stages are the given motions, with a grasp on the blackboard: (status, stages started)."""
     from types import SimpleNamespace
 
     import numpy as np
@@ -227,10 +232,9 @@ def test_set_down_lifts_off_what_it_struck_first_and_counts_a_line_down_stopped_
     monkeypatch.setattr(carry, "place_along", stage("down", down))
     Blackboard.set("/grasp", ExecutedGrasp(candidate=None, index=0, X_WT_grasp=np.eye(4), held=SimpleNamespace()))
     skill = SetDown(config=SetDown.Config(steps_per_tick=1000))
-    skill.setup(resources=Resources(robot=Robot(), extras={"toolbox": SimpleNamespace(gripper=Holding())}))
+    skill.setup(resources=Resources(robot=Robot(), extras={"toolbox": SimpleNamespace(gripper=gripper)}))
     skill.tick_once()
-    assert skill.status == outcome
-    assert started == stages
+    return skill.status, started
 
 
 @pytest.mark.parametrize(("moved", "next_plan"), [(0, True), (5, False)])
@@ -290,29 +294,4 @@ class Reading:
 def test_set_down_sets_down_what_fingers_stopped_apart_may_hold_and_nothing_once_they_closed_on_nothing(
     monkeypatch, readings, lift_off, outcome, stages
 ):
-    from types import SimpleNamespace
-
-    import numpy as np
-
-    import kpam_bt.manipulation.carry as carry
-    from kpam_bt.skills.grasp import ExecutedGrasp
-    from kpam_bt.skills.set_down import SetDown
-
-    started = []
-
-    def stage(name, motion):
-        def factory(*args, **kwargs):
-            started.append(name)
-            return motion
-
-        return factory
-
-    monkeypatch.setattr(carry, "lift_off", stage("lift off", lift_off))
-    monkeypatch.setattr(carry, "move_tool_to", stage("back over the table", Countdown(10)))
-    monkeypatch.setattr(carry, "place_along", stage("down", Countdown(10)))
-    Blackboard.set("/grasp", ExecutedGrasp(candidate=None, index=0, X_WT_grasp=np.eye(4), held=SimpleNamespace()))
-    skill = SetDown(config=SetDown.Config(steps_per_tick=1000))
-    skill.setup(resources=Resources(robot=Robot(), extras={"toolbox": SimpleNamespace(gripper=Reading(*readings))}))
-    skill.tick_once()
-    assert skill.status == outcome
-    assert started == stages
+    assert set_down(monkeypatch, Reading(*readings), lift_off, Countdown(10)) == (outcome, stages)
