@@ -302,6 +302,14 @@ def test_ctrl_c_in_a_worker_stops_the_campaign_the_same_way(tmp_path, monkeypatc
     assert [r["seed"] for r in results(tmp_path)] == [0, 1]
 
 
+def as_from_a_terminal() -> None:
+    """In the command's process before it starts: SIGINT handled by default and not blocked, as a shell starts a
+    command. The test process may have inherited another state from what ran in it before (in a full suite the
+    command started with SIGINT ignored or blocked, ran to its end and exited 0)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+
+
 def ctrl_c_from_the_terminal(folder: Path, *extra: str, preamble: str = "", start_limit_s: float = 60.0) -> str:
     """Run `kpam-bt eval` (slow_trial, 2 workers, `extra` options; `preamble` Python first) in a process of its own,
     send its process group SIGINT after 2 trials, as a terminal's Ctrl-C does, and check the clean stop: exit 130,
@@ -312,7 +320,8 @@ def ctrl_c_from_the_terminal(folder: Path, *extra: str, preamble: str = "", star
         f"from kpam_bt.cli import main; sys.exit(main({campaign_args(folder, 6, '--workers', '2', *extra)!r}))"
     )
     command = subprocess.Popen(
-        [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=as_from_a_terminal,
     )
     log = folder / LOGS[0]
     deadline = time.monotonic() + start_limit_s
