@@ -159,18 +159,20 @@ class _Compiled:
         pivot = np.abs(held).sum(axis=0) if len(held) else np.ones(problem.select.shape[1])
         self.point_weights = np.stack([pivot / pivot.sum(), np.full(len(pivot), 1.0 / len(pivot))])  # centre, mean
         select_centered = problem.select - problem.delta[:, None] * self.point_weights[0]
-        self.M_template = np.zeros((_ROW * K + 3, 4, 4))  # `_Model.M`'s constant entries
-        constant_rows = self.M_template[: _ROW * K].reshape(K, _ROW, 4, 4)
+        # `_Model.M`, one per problem: its constant entries set here, the keypoints' entries rewritten
+        # by each `_Model` (a fresh copy of a template cost more than the solve's arithmetic). Like
+        # the QP object and `kkt`, scratch: a problem serves one solve at a time.
+        M = np.zeros((_ROW * K + 3, 4, 4))
+        constant_rows = M[: _ROW * K].reshape(K, _ROW, 4, 4)
         constant_rows[:, 6, :3, 3] = self.sN_delta
         constant_rows[:, :, 3, 3] = self.constant
-        self.M_template[_ROW * K + np.arange(3), np.arange(3), 3] = 1.0  # c = R p_c + t
-        self.M_template = self.M_template.ravel()
+        M[_ROW * K + np.arange(3), np.arange(3), 3] = 1.0  # c = R p_c + t
+        self.M_flat, self.M = M.ravel(), M.reshape(_ROW * K + 3, 16)
         self._compile_point_entries(K)
         value_rows = _ROW * np.arange(K) + 6
         self.cost_values = slice(6, _ROW * C, _ROW)
         self.eq_values, self.ineq_values = value_rows[self.eq], value_rows[self.ineq]
         self.constraint_values = slice(_ROW * C + 6, _ROW * (C + Q + I), _ROW)  # g, then the linear h
-        self.n_out = _ROW * K + 3
         # Each row's term, for the report: cost rows, then g, linear h, norm and absolute h.
         self.cost_term = problem.cost_term.tolist()
         self.constraint_term = np.concatenate([problem.eq_term, problem.ineq_term, problem.norm_term,
@@ -201,7 +203,7 @@ class _Compiled:
         center = ((_ROW * K + a[0]) * 16 + a[0] * 4 + j[0], 6 * K + j[0], np.ones(a[0].shape))
         index, source, constant = (np.concatenate([part[i].ravel() for part in (jacobian, u, value, center)])
                                    for i in range(3))
-        used = constant != 0.0  # the template holds zeros there already
+        used = constant != 0.0  # zeros in M always
         self.M_index, self.M_source, self.M_constant = index[used], source[used], constant[used]
 
     def _compile_guesses(self, problem: KpamProblem) -> np.ndarray:
@@ -252,8 +254,9 @@ class _Model:
             b = problem.workspace["compiled"] = _Compiled(problem)
         self.b, self.p, self.P = b, problem, P
         points = b.keypoint_map.dot(P)  # see `_Compiled.keypoint_map`
-        X, Xt, pivot_O, mean = points[: b.K], points[b.K: 2 * b.K], points[2 * b.K], points[2 * b.K + 1]
-        self.guess_points = points[2 * b.K + 2:]
+        K = b.K
+        X, Xt = points[:K], points[K: 2 * K]
+        self.guess_points = points[2 * K + 2:]
         for row in b.unit_rows:  # a few rows: Python floats beat NumPy's per-call cost
             a0, a1, a2 = X[row].tolist()
             square = a0 * a0 + a1 * a1 + a2 * a2
@@ -263,17 +266,16 @@ class _Model:
             X[row] = Xt[row] = (a0 * inverse, a1 * inverse, a2 * inverse)  # directions: x - delta p_c = x
         self.X = X
         mean_square = float(np.vdot(P, P)) / len(P)
-        m0, m1, m2 = mean.tolist()
+        m0, m1, m2 = points[2 * K + 1].tolist()
         # Jacobians are taken in the scaled twist zeta = xi / scale = (v, size w), size the keypoints'
         # RMS spread: every coordinate is metres of keypoint motion, which conditions the QP.
         self.size_m = max(math.sqrt(max(mean_square - (m0 * m0 + m1 * m1 + m2 * m2), 0.0)), 0.01)
         inverse_size = 1.0 / self.size_m
         self.scale = np.array([1.0, 1.0, 1.0, inverse_size, inverse_size, inverse_size])
-        K = b.K
         Xt *= inverse_size
-        M = b.M_template.copy()  # [output, a, j] flat: the coefficient of T[a, j]
-        M[b.M_index] = b.M_constant * points[: 2 * K + 1].ravel()[b.M_source]  # see `_compile_point_entries`
-        self.M = M.reshape(b.n_out, 16)
+        # [output, a, j] flat: the coefficient of T[a, j]; see `_compile_point_entries`
+        b.M_flat[b.M_index] = b.M_constant * points[: 2 * K + 1].ravel()[b.M_source]
+        self.M = b.M
 
     def evaluate(self, T: np.ndarray) -> _Iterate:
         b = self.b
@@ -553,7 +555,7 @@ def _start(problem: KpamProblem, model: _Model, settings: SolverSettings) -> _It
     that leaves a constraint violated ends the refinement: that constraint binds, and further
     steps on the cost alone would only take the start away from the constrained optimum.
     """
-    e = model.evaluate(np.ascontiguousarray(_best_guess(problem, model)))
+    e = model.evaluate(_best_guess(problem, model))
     b = model.b
     if b.fit_is_optimum or e.cost <= 1e-24:
         return e
@@ -765,7 +767,7 @@ def _finish(model: _Model, e: _Iterate, status: str, iterations: int, start_s: f
         conflicting = tuple(term.describe() for term, v, is_cost in zip(model.p.terms, values, b.is_cost_term)
                             if not is_cost and v > settings.violation_tol)
     return KpamSolution(
-        T_action=e.T.copy(),
+        T_action=e.T,  # every iterate's T is a new array
         cost=e.cost,
         residuals=dict(zip(b.wheres, values)),
         max_violation=max_violation,
