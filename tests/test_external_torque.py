@@ -11,7 +11,7 @@ import pytest
 from kpam_bt.motion.kinematics import HAND_FRAME, panda_model
 from kpam_bt.motion.trajectory import panda_speed_limits, trajectory_through_waypoints
 from kpam_bt.world.cell import Cell
-from kpam_bt.world.external_torque import ExternalTorqueConfig, identified_model
+from kpam_bt.world.external_torque import identified_model
 from kpam_bt.world.robot import HAND_LINK, HOME_Q
 from kpam_bt.world.sim_robot import SimRobot
 
@@ -57,22 +57,22 @@ def test_at_rest_and_in_free_motion_the_estimate_is_zero(cell):
     trajectory = trajectory_through_waypoints([Q_HOME, Q_AWAY, Q_HOME], panda_speed_limits(), 0.6)
     residual = _track(robot, trajectory)
     print(f"free motion: max |tau_ext| per joint {np.round(residual.max(axis=0), 9)} N m")
-    assert residual.max() < 1e-6  # N m: the model is the simulated dynamics, link damping included
+    assert residual.max() < 1e-6  # N m: the model is the simulated dynamics (pybullet's link damping, ~0.1 N m, is off)
 
 
-def test_the_urdf_inertias_or_no_link_damping_leave_errors_the_identified_model_does_not(cell):
-    """What the identification is for: the URDF's inertias are off by N m, no damping by ~0.1 N m."""
+def test_the_urdf_inertias_leave_errors_the_identified_model_does_not(cell):
+    """What the identification is for: the URDF's inertias are off by N m."""
     trajectory = trajectory_through_waypoints([Q_HOME, Q_AWAY, Q_HOME], panda_speed_limits(), 0.6)
-    no_damping = SimRobot(cell, torque_config=ExternalTorqueConfig(link_damping=0.0))
+    robot = SimRobot(cell)
     urdf, panda = panda_model().model, panda_model()
     data = urdf.createData()
     joints = list(range(7)) + [9, 10]
     v_index = [urdf.idx_vs[j] for j in (*panda.arm_joint_ids, *panda.finger_joint_ids)]
-    no_damping_worst, urdf_worst = 0.0, 0.0
+    identified_worst, urdf_worst = 0.0, 0.0
     for i in range(int(trajectory.duration_s / cell.time_step_s)):
         before = p.getJointStates(cell.robot.body, joints, physicsClientId=cell.client)
-        no_damping.command_joints(*trajectory.sample((i + 1) * cell.time_step_s))
-        no_damping.step()
+        robot.command_joints(*trajectory.sample((i + 1) * cell.time_step_s))
+        robot.step()
         after = p.getJointStates(cell.robot.body, joints, physicsClientId=cell.client)
         q, dq, ddq = np.zeros(urdf.nq), np.zeros(urdf.nv), np.zeros(urdf.nv)
         q[v_index] = [s[0] for s in before]
@@ -80,10 +80,10 @@ def test_the_urdf_inertias_or_no_link_damping_leave_errors_the_identified_model_
         ddq[v_index] = [(a[1] - b[1]) / cell.time_step_s for a, b in zip(after, before)]
         tau_urdf = pin.rnea(urdf, data, q, dq, ddq)[v_index[:7]]
         urdf_worst = max(urdf_worst, float(np.max(np.abs([s[3] for s in after[:7]] - tau_urdf))))
-        no_damping_worst = max(no_damping_worst, float(np.max(np.abs(no_damping.external_torques()))))
-    print(f"max |residual|: URDF inertias {urdf_worst:.2f} N m, identified without damping {no_damping_worst:.3f} N m")
+        identified_worst = max(identified_worst, float(np.max(np.abs(robot.external_torques()))))
+    print(f"max |residual|: URDF inertias {urdf_worst:.2f} N m, identified {identified_worst:.2e} N m")
     assert urdf_worst > 1.0  # N m
-    assert 0.02 < no_damping_worst < 0.5  # N m
+    assert identified_worst < 1e-6  # N m
 
 
 def test_a_force_on_the_hand_shows_as_its_joint_torques(cell):

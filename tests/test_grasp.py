@@ -8,14 +8,14 @@ shoe-like shape with a U-shaped heel counter, at random poses, seen from one or 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from kpam_bt.errors import UserInputError
-from kpam_bt.motion.grasp import Grasp, plan_grasps
+from kpam_bt.motion.grasp import Grasp, GraspPlannerConfig, plan_grasps
 from kpam_bt.motion.grasp_hand import HandGeometry, body_boxes, box_corners
 from kpam_bt.transforms import make_X, rot_z, transform_points
 
@@ -343,6 +343,29 @@ def test_the_reachable_filter_removes_candidates_and_turns_the_hand_when_that_he
     np.testing.assert_allclose([g.score for g in turned], [g.score for g in unfiltered])
 
     assert plan_grasps("mug", points_W, keypoints_W, reachable=lambda X: False) == []
+
+
+def test_a_rank_orders_the_grasps_before_their_score_and_stops_the_reachable_test_early():
+    points_W, keypoints_W = upright_mug_cloud()
+    config = GraspPlannerConfig(max_grasps=3)
+    by_score = plan_grasps("mug", points_W, keypoints_W, config=replace(config, max_grasps=100))
+    centre_y = keypoints_W["top_center"][1]
+
+    def side(X_WG):  # 0 for grasps on the -y side of the mug, 1 for the +y side; a turned hand keeps its side
+        return 0.0 if X_WG[1, 3] < centre_y else 1.0
+
+    asked = []
+
+    def reachable(X_WG):
+        asked.append(X_WG)
+        return True
+
+    ranked = plan_grasps("mug", points_W, keypoints_W, reachable=reachable, rank=side, config=config)
+    assert [side(g.X_WG) for g in ranked] == [0.0] * 3  # the -y side first, though not the best scores
+    expected = [g for g in by_score if side(g.X_WG) == 0.0][:3]  # among one rank, by score
+    np.testing.assert_allclose([g.score for g in ranked], [g.score for g in expected])
+    assert len(asked) == 2 * 3  # grasp and pregrasp of each kept one, nothing further
+    assert side(by_score[0].X_WG) == 1.0  # by score alone a +y grasp would come first
 
 
 def test_the_pregrasp_is_checked_for_reachability_too():

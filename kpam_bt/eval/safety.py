@@ -19,7 +19,10 @@ from __future__ import annotations
 from collections import deque
 from typing import Any
 
+import numpy as np
 import pybullet as p
+
+from kpam_bt.transforms import from_pos_quat, inv
 
 MIN_FALL_M = 0.005  # shorter drops are contact jitter and settling, not falls
 SAFE_RELEASE_FALL_M = 0.03  # a release from higher than this drops the object
@@ -36,13 +39,22 @@ class FallWatch:
         self.falls: list[dict[str, Any]] = []
         self._widths: deque[float] = deque(maxlen=max(2, round(OPENING_WINDOW_S / cell.time_step_s)))
         self._falling_from: tuple[float, float, bool] | None = None  # (start_s, z, on_release)
-        self._last_supported_z = float(cell.X_WO()[2, 3])
+        self._X_IO: dict[int, np.ndarray] = {}  # per object body: its frame O in its inertial frame I, read once
+        self._last_supported_z = self._z()
+
+    def _z(self) -> float:
+        """The height of the object's frame O: cell.X_WO() with the constant X_IO read once per body (every step)."""
+        client, body = self.cell.client, self.cell.bodies["object"]
+        if body not in self._X_IO:
+            info = p.getDynamicsInfo(body, -1, physicsClientId=client)
+            self._X_IO[body] = inv(from_pos_quat(info[3], info[4]))
+        return float((from_pos_quat(*p.getBasePositionAndOrientation(body, physicsClientId=client)) @ self._X_IO[body])[2, 3])
 
     def __call__(self) -> None:
         cell = self.cell
         width = cell.robot.gripper_width()
         self._widths.append(width)
-        z = float(cell.X_WO()[2, 3])
+        z = self._z()
         touching = bool(p.getContactPoints(bodyA=cell.bodies["object"], physicsClientId=cell.client))
         if not touching and self._falling_from is None:
             on_release = bool(width - min(self._widths) > OPENING_M)

@@ -75,7 +75,8 @@ def pick(
             X_WT_up = tool_pose_now(toolbox)
             X_WT_up[2, 3] += height_m
             try:
-                return line_motion(toolbox, X_WT_up, "lift", allowances=(Allowance(body), Allowance("table")))
+                allowances = (Allowance(body), Allowance("table"))
+                return line_motion(toolbox, X_WT_up, "lift", allowances=allowances, speed_fraction=toolbox.config.lift_speed_fraction)
             except PlanningError as error:
                 failure = error
         raise failure

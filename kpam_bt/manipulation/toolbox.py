@@ -27,8 +27,9 @@ from kpam_bt.robot_interface import RobotInterface
 class ToolboxConfig:
     """Speeds, tolerances and planner settings of the primitives (SI units)."""
 
-    line_speed_fraction: float = 0.25  # of the Panda's joint limits: straight lines near contact (approach, place, lift)
-    retreat_speed_fraction: float = 0.5  # backing off a released object: faster than it can swing or settle onto a finger
+    line_speed_fraction: float = 0.4  # of the Panda's joint limits: straight lines near contact (approach, place, set down)
+    lift_speed_fraction: float = 0.5  # pick's lift of a grasped object off the table
+    retreat_speed_fraction: float = 0.8  # backing off a released object: faster than it can swing or settle onto a finger
     ik: IkConfig = IkConfig()
     planner: PlannerConfig = PlannerConfig()
     path_check: PathCheckConfig = PathCheckConfig()
@@ -36,7 +37,9 @@ class ToolboxConfig:
     # Lines that end in contact (approach to a grasp, placing): the arm may stop a little short, held by what it touches.
     contact_execution: ExecutionConfig = ExecutionConfig(goal_tolerance_rad=0.01, goal_velocity_tolerance_rad_s=0.05)
     gripper: GripperConfig = GripperConfig()
-    grasp_planner: GraspPlannerConfig = field(default_factory=lambda: GraspPlannerConfig(max_grasps=20))
+    # Grasps a plan hands on: the trees try at most 1 + TreeOptions.max_next_grasps (3) of them before
+    # planning anew; each is checked placeable first, the costliest part of PlanGrasp (20 before: 1 s a rack trial).
+    grasp_planner: GraspPlannerConfig = field(default_factory=lambda: GraspPlannerConfig(max_grasps=5))
     grip_force_N: float = 40.0  # per finger
     seed: int = 0  # the sampling planner's random stream
 

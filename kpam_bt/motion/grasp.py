@@ -3,8 +3,9 @@
 The keypoints say which part to grasp (a mug's rim away from its handle, a shoe's heel counter;
 kpam_bt.motion.grasp_candidates); local geometry from the point cloud alone says how
 (kpam_bt.motion.grasp_evaluation: antipodal normals, points between the pads, finger and hand
-clearance, no table contact). Candidates that pass are scored, ranked and, best first, checked
-with the caller's `reachable` callback (e.g. IK) until `max_grasps` are found.
+clearance, no table contact). Candidates that pass are scored, ranked (by the caller's `rank`
+first, where given, then by score) and, best first, checked with the caller's `reachable`
+callback (e.g. IK) until `max_grasps` are found.
 
 Score (higher is better), every term in [0, 1]:
 
@@ -101,13 +102,17 @@ def plan_grasps(
     *,
     table_z_m: float = 0.0,
     reachable: Callable[[np.ndarray], bool] | None = None,
+    rank: Callable[[np.ndarray], float] | None = None,
     config: GraspPlannerConfig = GraspPlannerConfig(),
     rng: np.random.Generator | None = None,
 ) -> list[Grasp]:
     """Grasps of the object seen as `points_W` (N, 3) [m], best first; empty when none passes.
 
     `reachable(X_WG)` is asked for the grasp and its pregrasp (both must pass); when it refuses,
-    the same grasp with the hand turned by pi about its approach axis is tried. `rng` only
+    the same grasp with the hand turned by pi about its approach axis is tried. `rank(X_WG)`, where
+    given, orders the candidates before their score does (lowest first; it must give a grasp and
+    its turned twin the same rank), so that `reachable` is asked only until `max_grasps` of the
+    best-ranked pass. `rng` only
     subsamples clouds larger than `config.max_points` and phases the sampled azimuths.
     """
     if category not in CATEGORIES:
@@ -139,7 +144,10 @@ def plan_grasps(
         if handle_W is not None and _handle_distance_m(evaluation, handle_W) < config.min_handle_distance_m:
             continue
         scored.append((_score(evaluation, handle_W, config), evaluation))
-    scored.sort(key=lambda item: -item[0])
+    if rank is None:
+        scored.sort(key=lambda item: -item[0])
+    else:
+        scored.sort(key=lambda item: (rank(item[1].X_WG), -item[0]))
 
     grasps: list[Grasp] = []
     for score, evaluation in scored:

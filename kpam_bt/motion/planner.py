@@ -44,8 +44,8 @@ class NoPathFound(KpamBtError):
 @dataclass(frozen=True)
 class PlannerConfig:
     clearance_m: float = 0.05  # moving over, the hand and held object stay this far above the highest obstacle
-    speed_fraction: float = 0.8  # of the joint limits, the hand empty (the arm tracks within 0.01 rad even at 1.0)
-    holding_speed_fraction: float = 0.5  # carrying an object: gentler on the grasp and on the held load's torque estimate
+    speed_fraction: float = 1.0  # of the joint limits, the hand empty (the arm tracks within 0.01 rad)
+    holding_speed_fraction: float = 1.0  # carrying an object (0.5 before: the same successes over 20 seeds a task at 1.0)
     move_sample_rad: float = 0.05  # lift-move-descend: the move over is sampled this finely (max over joints) for the spline
     rrt_step_rad: float = 0.25  # longest edge RRT-Connect adds (max over joints)
     rrt_max_iterations: int = 1500

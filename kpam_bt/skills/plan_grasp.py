@@ -85,8 +85,8 @@ class PlanGrasp(Skill):
         rng = np.random.default_rng(self.resources.extras.get("seed", 0))
         config = self.toolbox.config.grasp_planner
 
-        def plan(test):
-            return plan_grasps(self.task.category, points_W, estimate.as_dict(), reachable=test, config=config, rng=rng)
+        def plan(test, rank=None):
+            return plan_grasps(self.task.category, points_W, estimate.as_dict(), reachable=test, rank=rank, config=config, rng=rng)
 
         retreat = Retreat.Config()
         keypoints_placed_W = {name: transform_points(T_action, p_W) for name, p_W in estimate.as_dict().items()}
@@ -94,11 +94,16 @@ class PlanGrasp(Skill):
         def retreats_W(X_WT_place: np.ndarray) -> tuple[np.ndarray, ...]:
             return exit_lines(self.task.category, keypoints_placed_W, X_WT_place, retreat.exit_out_m, retreat.exit_up_m)
 
-        grasps = plan(placeable(self.toolbox, q_home, T_action, T_approach, retreats_W))
-        placed = bool(grasps)
-        if placed and self.problem.approach_offset_W is not None:
+        alignment = None
+        if self.problem.approach_offset_W is not None:
             approach_W = self.problem.approach_offset_W / np.linalg.norm(self.problem.approach_offset_W)
-            grasps = sorted(grasps, key=lambda g: closing_alignment(T_action @ g.X_WG, approach_W))
+
+            def alignment(X_WG: np.ndarray) -> float:
+                return closing_alignment(T_action @ X_WG, approach_W)
+
+        # Ranked before the (costly) placeable test, so it runs only until max_grasps pass.
+        grasps = plan(placeable(self.toolbox, q_home, T_action, T_approach, retreats_W), alignment)
+        placed = bool(grasps)
         if not grasps:
             grasps = plan(reachable(self.toolbox, q_home))
         if not grasps:

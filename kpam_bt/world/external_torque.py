@@ -9,10 +9,9 @@ The model is the one pybullet simulates, read back from it (`identified_model`),
 model comes from identification rather than from its URDF. They differ: without
 ``URDF_USE_INERTIA_FROM_FILE`` pybullet replaces each link's inertia tensor by one computed from
 its collision shape (the Panda URDF's placeholder 0.1 kg m^2 on every link becomes 0.0004 to 0.036),
-keeping the URDF's mass and centre of mass. pybullet also damps every link's motion with a force
-``-m v (k + k |v|)`` and a torque ``-I w (k + k |w|)`` at its centre of mass (``k`` = 0.04, the
-default linear and angular damping of a loaded URDF; Bullet's ``btMultiBody``), which the model
-adds as external forces. The URDF gives no joint damping or friction.
+keeping the URDF's mass and centre of mass. The cell's Panda has no link damping (kpam_bt/world/robot.py
+sets pybullet's default drag to 0), and the URDF gives no joint damping or friction, so nothing else
+acts on the arm but its motors, gravity and contacts.
 
 Each step is evaluated as pybullet integrates it (semi-implicit Euler): the dynamics at the state
 before the step (q_k, dq_k) with the acceleration (dq_k+1 - dq_k) / dt, against the motor torque of
@@ -39,14 +38,12 @@ import pybullet as p
 from kpam_bt.motion.kinematics import PandaModel, panda_model
 from kpam_bt.world.robot import ARM_JOINTS, FINGER_JOINTS
 
-PYBULLET_LINK_DAMPING = 0.04  # pybullet's default linear and angular damping of every link of a loaded URDF
 AT_LIMIT_RAD = 1e-3  # a joint this close to a position limit, or past it, may be pushed by the limit
 
 
 @dataclass(frozen=True)
 class ExternalTorqueConfig:
     filter_time_constant_s: float = 0.01  # first-order low-pass of the estimate (Franka's filtered estimate)
-    link_damping: float = PYBULLET_LINK_DAMPING  # the simulator's link damping, modelled (0: not modelled)
 
 
 @dataclass(frozen=True)
@@ -99,15 +96,6 @@ class ExternalTorqueEstimator:
         panda = panda_model() if model is None else model
         self.model = identified_model(client, body, panda)
         self._data = self.model.createData()
-        links = _simulated_links(client, body, panda.model)
-        self._link_joint = np.array([link.joint for link in links])
-        self._link_mass = np.array([link.mass_kg for link in links])
-        self._link_inertia = np.array([link.inertia_diagonal for link in links])
-        self._C_from_J = np.array([link.X_JC.inverse().action for link in links])  # twists, joint frame to inertial frame
-        self._J_from_C = np.array([link.X_JC.dualAction for link in links])  # wrenches, inertial frame to joint frame
-        self._sum_to_joints = np.zeros((self.model.njoints, len(links)))
-        self._sum_to_joints[self._link_joint, np.arange(len(links))] = 1.0
-        self._fext = pin.StdVec_Force([pin.Force.Zero() for _ in range(self.model.njoints)])
         self._joints = (*ARM_JOINTS, *FINGER_JOINTS)
         info = [p.getJointInfo(body, j, physicsClientId=client) for j in ARM_JOINTS]
         self._lower, self._upper = np.array([row[8] for row in info]), np.array([row[9] for row in info])
@@ -143,28 +131,8 @@ class ExternalTorqueEstimator:
         """The arm torques (7,) [N m] the simulated dynamics need for (q, dq, ddq) of arm and fingers (9,)."""
         q_full, dq_full, ddq_full = np.zeros(self.model.nq), np.zeros(self.model.nv), np.zeros(self.model.nv)
         q_full[self._q_index], dq_full[self._v_index], ddq_full[self._v_index] = q, dq, ddq
-        fext = self._damping_forces(q_full, dq_full)
-        tau = pin.rnea(self.model, self._data, q_full, dq_full, ddq_full, fext)
+        tau = pin.rnea(self.model, self._data, q_full, dq_full, ddq_full)
         return tau[self._v_index[: len(ARM_JOINTS)]]
-
-    def _damping_forces(self, q: np.ndarray, dq: np.ndarray) -> pin.StdVec_Force:
-        """pybullet's link damping as external forces on the model's joints (in their frames)."""
-        k = self.config.link_damping
-        if k > 0.0:
-            pin.forwardKinematics(self.model, self._data, q, dq)
-            v_J = np.array([v.vector for v in self._data.v])
-            v_C = (self._C_from_J @ v_J[self._link_joint][:, :, None])[:, :, 0]  # each link's twist at its centre of mass
-            speed, spin = v_C[:, :3], v_C[:, 3:]
-            f_C = np.hstack(
-                [
-                    -self._link_mass[:, None] * speed * (k + k * np.linalg.norm(speed, axis=1))[:, None],
-                    -self._link_inertia * spin * (k + k * np.linalg.norm(spin, axis=1))[:, None],
-                ]
-            )
-            f_J = self._sum_to_joints @ (self._J_from_C @ f_C[:, :, None])[:, :, 0]
-            for force, vector in zip(self._fext, f_J):
-                force.vector = vector
-        return self._fext
 
     def tau_ext(self) -> np.ndarray:
         """The filtered estimate (7,) [N m]."""

@@ -80,6 +80,9 @@ class Robot:
             flags=p.URDF_USE_SELF_COLLISION | p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT,
             physicsClientId=client,
         )
+        # No link damping: pybullet's default (a drag -m v (0.04 + 0.04 |v|) on every link, Bullet's
+        # btMultiBody) is no force a real arm feels, and the external-torque estimate would have to model it.
+        p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=client)
         p.setCollisionFilterPair(body, body, 6, HAND_LINK, 0, physicsClientId=client)
         p.setCollisionFilterPair(body, body, FINGER_JOINTS[0], FINGER_JOINTS[1], 0, physicsClientId=client)
         gear = p.createConstraint(

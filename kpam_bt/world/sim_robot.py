@@ -17,7 +17,7 @@ Simulator artefacts worked around here, named as such:
 - `release_finger_anchors`: pybullet's anchored finger contacts glue opening fingers to what they
   held (see `Robot.drop_finger_contacts`); opening the hand drops them first.
 - the external-torque estimate (`kpam_bt.world.external_torque`) uses the dynamics pybullet really
-  simulates (its inertias, its link damping), read back from it, and reports nothing for a joint
+  simulates (its inertias; the Panda's link damping is off), read back from it, and reports nothing for a joint
   held at its position limit, whose constraint torque pybullet does not report.
 
 The estimate is updated by `step()` only: steps the cell takes otherwise (the runner settling the
