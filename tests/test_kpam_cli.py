@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import importlib.util
 import json
+from collections import Counter
 
 import numpy as np
 import pytest
 
 from kpam_bt.cli import main
+from kpam_bt.kpam.bench import _orders
 from kpam_bt.task import load_task
 from kpam_bt.kpam.sampling import random_keypoints_W
 from kpam_bt.transforms import transform_points
@@ -119,3 +121,15 @@ def test_bench_solver_json(capsys):
 def test_bench_rejects_a_bad_count(capsys):
     assert main(["bench", "solver", "--count", "0"]) == 2
     assert "--count: 0 must be at least 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
+def test_bench_orders_balance_first_and_predecessor(n):
+    """The bench's solver orders: every solver comes first equally often and right after each other
+    solver equally often (a rotated order kept ours right after Drake on three problems in four)."""
+    orders = _orders(n)
+    assert all(sorted(order) == list(range(n)) for order in orders)
+    firsts = Counter(order[0] for order in orders)
+    pairs = Counter((order[i], order[i + 1]) for order in orders for i in range(n - 1))
+    assert len(firsts) == n and len(set(firsts.values())) == 1
+    assert len(pairs) == n * (n - 1) and len(set(pairs.values())) == 1

@@ -6,10 +6,10 @@ finite-difference gradients (`slsqp`, the baseline `speedup_vs_slsqp` and `cost_
 refer to) and with analytic gradients (`slsqp_analytic`, a stronger baseline); each SLSQP time
 includes building its reference problem and that start. Then by Drake's default solver from that
 start when pydrake is installed (the `bench` extra; `speedup_vs_drake` and `cost_gap_vs_drake` in
-details). Solvers alternate problem by problem, so machine load hits all alike, and their order
-rotates by one solver per problem, so each runs first and after each of the others equally often
-(a solver is slower right after another has filled the caches with its own code and data; with a
-fixed order ours always ran after Drake). A progress bar goes to stderr. A solve succeeds when it
+details). Solvers alternate problem by problem, so machine load hits all alike, and their order follows a
+Williams design (`_orders`), so each runs first and right after each of the others equally often
+(a solver is slower right after another has filled the caches with its own code and data: with a
+fixed order, or one rotated by a solver per problem, ours ran after Drake on most problems). A progress bar goes to stderr. A solve succeeds when it
 reports success and violates no constraint by more than 1e-6. Costs are compared with the
 reference's own formulas. With --json the last line is {"tasks": {TASK: {"ours": {"median_ms",
 "p99_ms", "success_rate"}, "slsqp": {...}, "drake": {...} or null, "speedup_vs_slsqp",
@@ -78,6 +78,16 @@ def _drake_solver():
     return solve_drake
 
 
+def _orders(n: int) -> list[list[int]]:
+    """A Williams design for n solvers: sequences in which each solver comes first equally often and
+    right after each other solver equally often (n sequences for even n, 2 n for odd n)."""
+    first = [0]
+    for i in range(1, n):
+        first.append((i + 1) // 2 if i % 2 else n - i // 2)
+    orders = [[(j + shift) % n for j in first] for shift in range(n)]
+    return orders if n % 2 == 0 else orders + [order[::-1] for order in orders]
+
+
 def bench_task(name: str, count: int, seed: int, progress: tqdm) -> dict:
     task = load_task(name)
     frames = fixture_frames()  # the shipped cell's layout
@@ -112,9 +122,9 @@ def bench_task(name: str, count: int, seed: int, progress: tqdm) -> dict:
         runs = [run_ours, lambda: run_slsqp(slsqp, False), lambda: run_slsqp(analytic, True)]
         if solve_drake is not None:
             runs.append(run_drake)
-        shift = index % len(runs)
-        for run in runs[shift:] + runs[:shift]:
-            run()
+        orders = _orders(len(runs))
+        for i in orders[index % len(orders)]:
+            runs[i]()
         progress.update()
     gaps, analytic_gaps = _gaps(ours, slsqp), _gaps(ours, analytic)
     drake_gaps = _gaps(ours, drake) if solve_drake is not None else np.zeros(0)
