@@ -55,6 +55,7 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import proxsuite
@@ -271,11 +272,16 @@ class _Model:
         # RMS spread: every coordinate is metres of keypoint motion, which conditions the QP.
         self.size_m = max(math.sqrt(max(mean_square - (m0 * m0 + m1 * m1 + m2 * m2), 0.0)), 0.01)
         inverse_size = 1.0 / self.size_m
-        self.scale = np.array([1.0, 1.0, 1.0, inverse_size, inverse_size, inverse_size])
         Xt *= inverse_size
         # [output, a, j] flat: the coefficient of T[a, j]; see `_compile_point_entries`
         b.M_flat[b.M_index] = b.M_constant * points[: 2 * K + 1].ravel()[b.M_source]
         self.M = b.M
+
+    @cached_property
+    def scale(self) -> np.ndarray:
+        """xi = scale * zeta (built when first needed: a start that is the optimum never needs it)."""
+        inverse_size = 1.0 / self.size_m
+        return np.array([1.0, 1.0, 1.0, inverse_size, inverse_size, inverse_size])
 
     def evaluate(self, T: np.ndarray) -> _Iterate:
         b = self.b
