@@ -6,12 +6,13 @@ finite-difference gradients (`slsqp`, the baseline `speedup_vs_slsqp` and `cost_
 refer to) and with analytic gradients (`slsqp_analytic`, a stronger baseline); each SLSQP time
 includes building its reference problem and that start. Then by Drake's default solver from that
 start when pydrake is installed (the `bench` extra; `speedup_vs_drake` and `cost_gap_vs_drake` in
-details). Solvers alternate problem by problem, so machine load hits all alike, and their order follows a
-Williams design (`_orders`), so each runs first and right after each of the others equally often
-(a solver is slower right after another has filled the caches with its own code and data: with a
-fixed order, or one rotated by a solver per problem, ours ran after Drake on most problems). A progress bar goes to stderr. A solve succeeds when it
-reports success and violates no constraint by more than 1e-6. Costs are compared with the
-reference's own formulas. With --json the last line is {"tasks": {TASK: {"ours": {"median_ms",
+details). Solvers alternate problem by problem, so machine load hits all alike, in orders from a
+Williams design (`_orders`): each runs first and right after each of the others equally often (a
+solver is slower right after another has filled the caches with its own code and data; a fixed
+order, or one rotated by a solver per problem, put ours right after Drake on most problems). A
+progress bar goes to stderr. A solve succeeds when it reports success and violates no constraint
+by more than 1e-6. Costs are compared with the reference's own formulas. With --json the last
+line is {"tasks": {TASK: {"ours": {"median_ms",
 "p99_ms", "success_rate"}, "slsqp": {...}, "drake": {...} or null, "speedup_vs_slsqp",
 "cost_gap_vs_slsqp"}}, "slsqp_gradients": ..., "details": {TASK: {"slsqp_analytic": {...},
 "speedup_vs_slsqp_analytic", "cost_gap_vs_slsqp_analytic", "max_cost_gap_vs_slsqp",
