@@ -3,6 +3,8 @@ decided from the external-torque estimate alone (no contact query), outside expe
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pybullet as p
 import pytest
@@ -160,3 +162,18 @@ def test_contact_inside_the_expected_window_does_not_fail_and_outside_it_does(ce
     cell.robot.set_q(Q_HOME)
     status, _ = _run(TrajectoryExecution(robot, trajectory, CONTACT_EXECUTION))
     assert status.state is ExecutionState.FAILED and status.collision is not None, status.reason
+
+
+def test_a_line_held_short_by_a_contact_has_arrived_where_the_stall_tolerance_allows(cell, robot):
+    trajectory, top_W = _press_down_line(robot, 0.015)  # the box stops the fingertips 15 mm before the line's end
+    _box(cell, top_W - np.array([0.0, 0.0, 0.06 + 0.012]), half_extent_m=0.06)  # wider than the open fingers
+    strict, _ = _run(TrajectoryExecution(robot, trajectory, CONTACT_EXECUTION, expected_contact=(0.5, 1.0)))
+    assert strict.state is ExecutionState.FAILED and "did not settle" in strict.reason, strict.reason
+    assert CONTACT_EXECUTION.goal_tolerance_rad < strict.tracking_error_rad < 0.04
+    cell.robot.set_q(Q_HOME)
+    robot = SimRobot(cell)  # its torque estimate starts afresh, not from the pressing above
+    stalling = replace(CONTACT_EXECUTION, stall_tolerance_rad=0.04)
+    held, _ = _run(TrajectoryExecution(robot, trajectory, stalling, expected_contact=(0.5, 1.0)))
+    assert held.state is ExecutionState.DONE and "short of the goal" in held.reason, held.reason
+    # It arrived once at rest for the dwell, long before the settle timeout.
+    assert held.sim_time_s < trajectory.duration_s + stalling.stall_dwell_s + 0.3 < strict.sim_time_s

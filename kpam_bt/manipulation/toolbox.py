@@ -35,7 +35,9 @@ class ToolboxConfig:
     path_check: PathCheckConfig = PathCheckConfig()
     execution: ExecutionConfig = ExecutionConfig()
     # Lines that end in contact (approach to a grasp, placing): the arm may stop a little short, held by what it touches.
-    contact_execution: ExecutionConfig = ExecutionConfig(goal_tolerance_rad=0.01, goal_velocity_tolerance_rad_s=0.05)
+    contact_execution: ExecutionConfig = ExecutionConfig(
+        goal_tolerance_rad=0.01, goal_velocity_tolerance_rad_s=0.05, stall_tolerance_rad=0.04
+    )
     gripper: GripperConfig = GripperConfig()
     # Grasps a plan hands on: the trees try at most 1 + TreeOptions.max_next_grasps (3) of them before
     # planning anew; each is checked placeable first, the costliest part of PlanGrasp (20 before: 1 s a rack trial).

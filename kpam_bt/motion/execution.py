@@ -12,7 +12,9 @@ positions and velocities, and the external-torque estimate. Only that decides th
   the motion where the plan expects contact fails it as a collision, naming the joint (a held
   load's torques taken out first);
 - after the trajectory's end the arm is held at the final configuration until it settles within
-  the goal tolerance, or fails when it does not.
+  the goal tolerance, or fails when it does not; a line that ends in contact may instead come to
+  rest a little short of it, held by what it touches (`stall_tolerance_rad`), which counts as
+  arrived (a mug on its peg or shelf stops the hand 0.01-0.03 rad short).
 
 The fingers are not commanded here: the hand keeps whatever the gripper last commanded, so a held
 object stays gripped while the arm moves.
@@ -45,6 +47,10 @@ class ExecutionConfig:
     goal_tolerance_rad: float = 2e-3  # every joint this close to the final configuration ...
     goal_velocity_tolerance_rad_s: float = 0.02  # ... and this slow counts as arrived
     settle_timeout_s: float = 1.5  # time allowed after the trajectory's end to arrive
+    # After the trajectory's end, an arm at rest (goal_velocity_tolerance) for stall_dwell_s within this of
+    # the final configuration has arrived, held short by a contact (0: only the goal tolerance counts).
+    stall_tolerance_rad: float = 0.0
+    stall_dwell_s: float = 0.25
     collision: CollisionConfig = CollisionConfig()
 
 
@@ -83,6 +89,7 @@ class TrajectoryExecution:
         self.expected_contact = expected_contact
         self._dt_s = robot.control_period_s
         self._steps = 0
+        self._at_rest_since_s: float | None = None  # after the trajectory's end: since when the arm has been at rest
         # The reference at every step to the end and one past it (held there after), sampled at once.
         steps_to_end = math.ceil(trajectory.duration_s / self._dt_s) + 1
         self._q_ref, self._qd_ref = trajectory.sample_many(self._dt_s * np.arange(1, steps_to_end + 1))
@@ -132,9 +139,13 @@ class TrajectoryExecution:
             if error > self.config.max_tracking_error_rad:
                 return self._halt(ExecutionState.FAILED, t, error, f"tracking error {error:.3f} rad")
             if t >= self.trajectory.duration_s:
-                arrived = error <= self.config.goal_tolerance_rad and np.max(np.abs(qd)) <= self.config.goal_velocity_tolerance_rad_s
-                if arrived:
+                at_rest = np.max(np.abs(qd)) <= self.config.goal_velocity_tolerance_rad_s
+                self._at_rest_since_s = (t if self._at_rest_since_s is None else self._at_rest_since_s) if at_rest else None
+                if at_rest and error <= self.config.goal_tolerance_rad:
                     self._status = self._status_now(ExecutionState.DONE, t, error)
+                    return self._status
+                if at_rest and error <= self.config.stall_tolerance_rad and t - self._at_rest_since_s >= self.config.stall_dwell_s:
+                    self._status = self._status_now(ExecutionState.DONE, t, error, f"held {error:.4f} rad short of the goal")
                     return self._status
                 if t >= self.trajectory.duration_s + self.config.settle_timeout_s:
                     return self._halt(ExecutionState.FAILED, t, error, f"did not settle: error {error:.4f} rad")
