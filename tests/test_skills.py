@@ -240,3 +240,17 @@ def test_perceive_fails_typed_when_the_camera_misses_the_object(mug_cells):
         assert get("error").code == ErrorCode.NO_OBJECT
     finally:
         cell.robot.set_q(q)
+
+
+def test_placeable_refuses_a_grasp_whose_arm_stands_in_a_fixture_though_its_place_is_clear(mug_cells):
+    from kpam_bt.manipulation.carry import placeable
+    from kpam_bt.world.robot import HOME_Q
+
+    toolbox = mug_cells[2].resources.extras["toolbox"]
+    R_down = np.diag([1.0, -1.0, -1.0])  # the tool pointing down
+    X_WG_in_post = make_X(R_down, [0.5, 0.4, 0.1])  # the hand in the rack's post (at (0.5, 0.4), 0.22 m tall)
+    X_WG_clear = make_X(R_down, [0.5, 0.1, 0.1])
+    T_aside = make_X(p=[0.0, -0.3, 0.05])  # the place and pre-place: clear of the post for both
+    test = placeable(toolbox, np.array(HOME_Q), T_aside, T_aside)
+    assert test(X_WG_clear)
+    assert not test(X_WG_in_post)

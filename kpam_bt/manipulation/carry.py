@@ -161,12 +161,17 @@ def placeable(
     there to the place pose T_action X_WG and on by each displacement `retreats_W(X_WT_place)`
     gives (world vectors [m]) -- the lines `place_along` and `retreat` will move along -- with the arm clear of
     the cell along those lines, at their waypoints (an elbow can dip to the table midway along a line
-    whose ends are clear)."""
+    whose ends are clear), and clear of the fixtures at X_WG itself, the hand allowed near the table
+    (a lying mug's grasp next to the shelf put the wrist in it: no motion could reach the pregrasp)."""
     cartesian = toolbox.config.planner.cartesian
     _ignore_object = (Allowance("object"),)  # it will be in the hand, not where it stands now
+    # At the grasp the hand is at the object and may be near the table (the grasp planner checked it
+    # against the cloud and the table plane); the rest of the arm must clear the fixtures.
+    _at_the_grasp = (Allowance("object"), Allowance("table", HAND_LINKS))
 
     def test(X_WG: np.ndarray) -> bool:
-        if not solve_ik(X_WG, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik).success:
+        q_grasp = solve_ik(X_WG, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik).q
+        if q_grasp is None or not toolbox.checker.check(q_grasp[None, :], allowances=_at_the_grasp).collision_free:
             return False
         X_WT = T_approach @ X_WG
         q = solve_ik(X_WT, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik).q
