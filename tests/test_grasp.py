@@ -375,6 +375,14 @@ def test_the_pregrasp_is_checked_for_reachability_too():
     assert plan_grasps("mug", points_W, keypoints_W, reachable=lambda X: X[2, 3] < rim_z) == []
 
 
+def test_the_pregrasp_may_have_a_test_of_its_own():
+    points_W, keypoints_W = upright_mug_cloud()
+    rim_z = keypoints_W["top_center"][2]
+    below_rim = lambda X: X[2, 3] < rim_z  # noqa: E731: every grasp passes, no pregrasp (10 cm back, above) does
+    assert plan_grasps("mug", points_W, keypoints_W, reachable=below_rim, pregrasp_reachable=lambda X: True)
+    assert plan_grasps("mug", points_W, keypoints_W, reachable=lambda X: True, pregrasp_reachable=below_rim) == []
+
+
 def test_a_table_above_the_mug_leaves_no_grasp():
     points_W, keypoints_W = upright_mug_cloud()
     assert plan_grasps("mug", points_W, keypoints_W, table_z_m=keypoints_W["top_center"][2]) == []

@@ -95,10 +95,16 @@ def pick(
     )
 
 
-def reachable(toolbox: Toolbox, q_seed: np.ndarray) -> Callable[[np.ndarray], bool]:
-    """The grasp planner's filter: does IK (seeded at q_seed) reach the tool pose X_WG?"""
+def reachable(toolbox: Toolbox, q_seed: np.ndarray, *, clear: bool = False) -> Callable[[np.ndarray], bool]:
+    """The grasp planner's filter: does IK (seeded at q_seed) reach the tool pose X_WG? With `clear`, the arm
+    there must also clear the cell (the object ignored, the hand allowed near the table): a pregrasp
+    with the wrist in a fixture is one no motion reaches."""
+    near_the_object = (Allowance("object"), Allowance("table", HAND_LINKS))
 
     def test(X_WG: np.ndarray) -> bool:
-        return solve_ik(X_WG, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik).success
+        q = solve_ik(X_WG, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik).q
+        if q is None:
+            return False
+        return not clear or toolbox.checker.check(q[None, :], allowances=near_the_object).collision_free
 
     return test

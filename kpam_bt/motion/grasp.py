@@ -102,14 +102,16 @@ def plan_grasps(
     *,
     table_z_m: float = 0.0,
     reachable: Callable[[np.ndarray], bool] | None = None,
+    pregrasp_reachable: Callable[[np.ndarray], bool] | None = None,
     rank: Callable[[np.ndarray], float] | None = None,
     config: GraspPlannerConfig = GraspPlannerConfig(),
     rng: np.random.Generator | None = None,
 ) -> list[Grasp]:
     """Grasps of the object seen as `points_W` (N, 3) [m], best first; empty when none passes.
 
-    `reachable(X_WG)` is asked for the grasp and its pregrasp (both must pass); when it refuses,
-    the same grasp with the hand turned by pi about its approach axis is tried. `rank(X_WG)`, where
+    `reachable(X_WG)` is asked for the grasp and `pregrasp_reachable` (default: `reachable`) for its
+    pregrasp (both must pass); when either refuses, the same grasp with the hand turned by pi about
+    its approach axis is tried. `rank(X_WG)`, where
     given, orders the candidates before their score does (lowest first; it must give a grasp and
     its turned twin the same rank), so that `reachable` is asked only until `max_grasps` of the
     best-ranked pass. `rng` only
@@ -160,7 +162,7 @@ def plan_grasps(
                 kind=evaluation.kind,
                 pregrasp_distance_m=config.pregrasp_distance_m,
             )
-            if reachable is None or (reachable(grasp.X_WG) and reachable(grasp.X_WGpregrasp)):
+            if reachable is None or (reachable(grasp.X_WG) and (pregrasp_reachable or reachable)(grasp.X_WGpregrasp)):
                 grasps.append(grasp)
                 break
         if len(grasps) == config.max_grasps:

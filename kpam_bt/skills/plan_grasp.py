@@ -27,7 +27,8 @@ def closing_alignment(X_WT_place: np.ndarray, approach_W: np.ndarray) -> float:
 class PlanGrasp(Skill):
     """Plan grasps on the segmented cloud, best first, that the arm can reach and then place.
 
-    A candidate is kept when IK reaches its grasp and pregrasp poses and, applying the action,
+    A candidate is kept when IK reaches its grasp and pregrasp poses with the arm clear of the cell
+    there and, applying the action to the grasp (not to the pregrasp, which is never placed from),
     its place and pre-place poses and the arm can follow the place line and Retreat's exit lines
     (kpam_bt.manipulation.carry.placeable, kpam_bt.skills.retreat.exit_lines). Placeable candidates
     are tried in increasing order of `closing_alignment` (the fingers closing across the place's
@@ -85,8 +86,11 @@ class PlanGrasp(Skill):
         rng = np.random.default_rng(self.resources.extras.get("seed", 0))
         config = self.toolbox.config.grasp_planner
 
-        def plan(test, rank=None):
-            return plan_grasps(self.task.category, points_W, estimate.as_dict(), reachable=test, rank=rank, config=config, rng=rng)
+        def plan(test, rank=None, pregrasp=None):
+            return plan_grasps(
+                self.task.category, points_W, estimate.as_dict(), reachable=test, pregrasp_reachable=pregrasp, rank=rank,
+                config=config, rng=rng,
+            )
 
         retreat = Retreat.Config()
         keypoints_placed_W = {name: transform_points(T_action, p_W) for name, p_W in estimate.as_dict().items()}
@@ -102,7 +106,9 @@ class PlanGrasp(Skill):
                 return closing_alignment(T_action @ X_WG, approach_W)
 
         # Ranked before the (costly) placeable test, so it runs only until max_grasps pass.
-        grasps = plan(placeable(self.toolbox, q_home, T_action, T_approach, retreats_W), alignment)
+        # The grasp must be placeable; its pregrasp only reached with the arm clear (not placed from).
+        pregrasp = reachable(self.toolbox, q_home, clear=True)
+        grasps = plan(placeable(self.toolbox, q_home, T_action, T_approach, retreats_W), alignment, pregrasp)
         placed = bool(grasps)
         if not grasps:
             grasps = plan(reachable(self.toolbox, q_home))
