@@ -76,7 +76,7 @@ def test_close_on_a_box_detects_the_grasp_from_width_and_force(cell, force_N):
     box = _box_between_fingers(cell)
     robot = SimRobot(cell)
     gripper = Gripper(robot)
-    assert gripper.width_m() == pytest.approx(0.08, abs=3e-4)  # open (the contact solver's 1e-4 residual leaves 0.14 mm)
+    assert gripper.width_m() == pytest.approx(0.08, abs=1e-4)  # open
     assert not gripper.grasp_check().held and not gripper.grasp_check().closed_apart  # open
     gripper.close(force_N)
     assert _finish(gripper).state is ExecutionState.DONE

@@ -31,7 +31,7 @@ OBJECT_POSES: tuple[str, ...] = ("upright", "lying", "any")
 CAMERA_NAMES: tuple[str, ...] = ("wrist", "fixed")
 FIXED_CAMERA_EYE_W: tuple[float, float, float] = (1.05, -0.40, 0.60)  # front right of the table, 0.7 m from the holding point
 SETTLE_MAX_STEPS = 1200  # 5 s at 240 Hz
-SOLVER_RESIDUAL_THRESHOLD = 1e-4  # pybullet's contact solver stops here (its default 1e-7)
+SOLVER_RESIDUAL_THRESHOLD = 1e-5  # pybullet's contact solver stops here (its default 1e-7)
 
 
 class ObjectNotSettled(KpamBtError):
@@ -97,9 +97,9 @@ class Cell:
         try:
             p.setGravity(0.0, 0.0, -9.81, physicsClientId=client)
             p.setTimeStep(time_step_s, physicsClientId=client)
-            # The contact solver stops at a residual of 1e-4 instead of pybullet's 1e-7, which a resting
-            # mug's 55 contact points never reach in 50 iterations: 0.32 against 0.72 ms a step, the
-            # same successes over 20 seeds a task (docs/architecture.md, "Timing of motions").
+            # The contact solver stops at a residual of 1e-5 instead of pybullet's 1e-7, which a resting
+            # mug's 55 contact points never reach in 50 iterations: 0.23 against 0.46 ms a step. At 1e-4
+            # (as fast) a lying mug dropped on the table still crept after 5 s (1 drop in 120).
             p.setPhysicsEngineParameter(solverResidualThreshold=SOLVER_RESIDUAL_THRESHOLD, physicsClientId=client)
             bodies = {"floor": create_floor(client, layout), "table": create_table(client, layout)}
             robot = Robot.load(client)
