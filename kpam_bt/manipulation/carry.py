@@ -19,7 +19,7 @@ import numpy as np
 
 from kpam_bt.manipulation.held import HeldObject
 from kpam_bt.manipulation.motion import MotionSequence, PlanningError, Wait
-from kpam_bt.manipulation.pick import HAND_LINKS
+from kpam_bt.manipulation.pick import HAND_LINKS, reachable
 from kpam_bt.manipulation.stages import check_held, free_motion, ik_or_raise, line_motion, open_gripper, tool_pose_now
 from kpam_bt.manipulation.toolbox import Toolbox
 from kpam_bt.motion.cartesian import CartesianPathError, plan_cartesian_line
@@ -167,11 +167,10 @@ def placeable(
     _ignore_object = (Allowance("object"),)  # it will be in the hand, not where it stands now
     # At the grasp the hand is at the object and may be near the table (the grasp planner checked it
     # against the cloud and the table plane); the rest of the arm must clear the fixtures.
-    _at_the_grasp = (Allowance("object"), Allowance("table", HAND_LINKS))
+    reached_clear = reachable(toolbox, q_seed, clear=True)
 
     def test(X_WG: np.ndarray) -> bool:
-        q_grasp = solve_ik(X_WG, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik).q
-        if q_grasp is None or not toolbox.checker.check(q_grasp[None, :], allowances=_at_the_grasp).collision_free:
+        if not reached_clear(X_WG):
             return False
         X_WT = T_approach @ X_WG
         q = solve_ik(X_WT, frame=TOOL_FRAME, q_seed=q_seed, config=toolbox.config.ik).q

@@ -76,7 +76,8 @@ def pick(
             X_WT_up[2, 3] += height_m
             try:
                 allowances = (Allowance(body), Allowance("table"))
-                return line_motion(toolbox, X_WT_up, "lift", allowances=allowances, speed_fraction=toolbox.config.lift_speed_fraction)
+                speed = toolbox.config.lift_speed_fraction
+                return line_motion(toolbox, X_WT_up, "lift", allowances=allowances, speed_fraction=speed)
             except PlanningError as error:
                 failure = error
         raise failure

@@ -140,11 +140,15 @@ class TrajectoryExecution:
                 return self._halt(ExecutionState.FAILED, t, error, f"tracking error {error:.3f} rad")
             if t >= self.trajectory.duration_s:
                 at_rest = np.max(np.abs(qd)) <= self.config.goal_velocity_tolerance_rad_s
-                self._at_rest_since_s = (t if self._at_rest_since_s is None else self._at_rest_since_s) if at_rest else None
+                if not at_rest:
+                    self._at_rest_since_s = None
+                elif self._at_rest_since_s is None:
+                    self._at_rest_since_s = t
                 if at_rest and error <= self.config.goal_tolerance_rad:
                     self._status = self._status_now(ExecutionState.DONE, t, error)
                     return self._status
-                if at_rest and error <= self.config.stall_tolerance_rad and t - self._at_rest_since_s >= self.config.stall_dwell_s:
+                stalled_s = 0.0 if self._at_rest_since_s is None else t - self._at_rest_since_s
+                if at_rest and error <= self.config.stall_tolerance_rad and stalled_s >= self.config.stall_dwell_s:
                     self._status = self._status_now(ExecutionState.DONE, t, error, f"held {error:.4f} rad short of the goal")
                     return self._status
                 if t >= self.trajectory.duration_s + self.config.settle_timeout_s:

@@ -111,11 +111,10 @@ def plan_grasps(
 
     `reachable(X_WG)` is asked for the grasp and `pregrasp_reachable` (default: `reachable`) for its
     pregrasp (both must pass); when either refuses, the same grasp with the hand turned by pi about
-    its approach axis is tried. `rank(X_WG)`, where
-    given, orders the candidates before their score does (lowest first; it must give a grasp and
-    its turned twin the same rank), so that `reachable` is asked only until `max_grasps` of the
-    best-ranked pass. `rng` only
-    subsamples clouds larger than `config.max_points` and phases the sampled azimuths.
+    its approach axis is tried. `rank(X_WG)`, where given, orders the candidates before their score
+    does (lowest first; it must give a grasp and its turned twin the same rank), so that the tests
+    run only until `max_grasps` of the best-ranked pass. `rng` only subsamples clouds larger than
+    `config.max_points` and phases the sampled azimuths.
     """
     if category not in CATEGORIES:
         raise UserInputError(f"plan_grasps: category '{category}' has no grasp strategy {choices(CATEGORIES)}")
@@ -151,6 +150,7 @@ def plan_grasps(
     else:
         scored.sort(key=lambda item: (rank(item[1].X_WG), -item[0]))
 
+    pregrasp_reachable = pregrasp_reachable or reachable
     grasps: list[Grasp] = []
     for score, evaluation in scored:
         for X_WG in (evaluation.X_WG, evaluation.X_WG @ X_GGflipped):
@@ -162,7 +162,9 @@ def plan_grasps(
                 kind=evaluation.kind,
                 pregrasp_distance_m=config.pregrasp_distance_m,
             )
-            if reachable is None or (reachable(grasp.X_WG) and (pregrasp_reachable or reachable)(grasp.X_WGpregrasp)):
+            if (reachable is None or reachable(grasp.X_WG)) and (
+                pregrasp_reachable is None or pregrasp_reachable(grasp.X_WGpregrasp)
+            ):
                 grasps.append(grasp)
                 break
         if len(grasps) == config.max_grasps:
