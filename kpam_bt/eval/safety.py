@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
-from kpam_bt.transforms import from_pos_quat, inv
+from kpam_bt.world.objects.spawn import inertial_X_IO, object_pose
 
 MIN_FALL_M = 0.005  # shorter drops are contact jitter and settling, not falls
 SAFE_RELEASE_FALL_M = 0.03  # a release from higher than this drops the object
@@ -46,9 +46,8 @@ class FallWatch:
         """The height of the object's frame O: cell.X_WO() with the constant X_IO read once per body (every step)."""
         client, body = self.cell.client, self.cell.bodies["object"]
         if body not in self._X_IO:
-            info = p.getDynamicsInfo(body, -1, physicsClientId=client)
-            self._X_IO[body] = inv(from_pos_quat(info[3], info[4]))
-        return float((from_pos_quat(*p.getBasePositionAndOrientation(body, physicsClientId=client)) @ self._X_IO[body])[2, 3])
+            self._X_IO[body] = inertial_X_IO(client, body)
+        return float(object_pose(client, body, self._X_IO[body])[2, 3])
 
     def __call__(self) -> None:
         cell = self.cell

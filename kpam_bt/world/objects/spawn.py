@@ -107,13 +107,21 @@ def spawn_object(client: int, asset: ObjectAsset, X_WO: np.ndarray) -> int:
     return body
 
 
-def object_pose(client: int, body: int) -> np.ndarray:
-    """X_WO of a body whose base frame is O: pybullet reports the inertial frame I, so X_WO = X_WI inv(X_OI)."""
+def inertial_X_IO(client: int, body: int) -> np.ndarray:
+    """X_IO of a body whose base frame is O: where O sits in the inertial frame I pybullet reports (constant)."""
+    import pybullet as p
+
+    info = p.getDynamicsInfo(body, -1, physicsClientId=client)
+    return inv(from_pos_quat(info[3], info[4]))
+
+
+def object_pose(client: int, body: int, X_IO: np.ndarray | None = None) -> np.ndarray:
+    """X_WO of a body whose base frame is O: pybullet reports the inertial frame I, so X_WO = X_WI X_IO
+    (X_IO read from pybullet unless given: `inertial_X_IO`, for a caller that asks every step)."""
     import pybullet as p
 
     X_WI = from_pos_quat(*p.getBasePositionAndOrientation(body, physicsClientId=client))
-    info = p.getDynamicsInfo(body, -1, physicsClientId=client)
-    return X_WI @ inv(from_pos_quat(info[3], info[4]))
+    return X_WI @ (inertial_X_IO(client, body) if X_IO is None else X_IO)
 
 
 def set_object_pose(client: int, body: int, asset: ObjectAsset, X_WO: np.ndarray) -> None:
